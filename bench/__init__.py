@@ -1,0 +1,1 @@
+"""Benchmarks, run with `cartpole-hil bench NAME`."""

@@ -1,0 +1,27 @@
+"""`cartpole-hil bench NAME`: each benchmark is a module ``bench.<name>`` with ``add_arguments`` and ``run``.
+
+Figures are printed as absolute times and as ratios measured in the same run (the machines are shared and
+noisy, so only the ratios compare across runs).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHMARKS = {
+    "fmu": "one 1 ms co-simulation step: wrapper vs FMPy high-level calls vs simulate_fmu",
+    "controller": "microseconds per firmware tick for each law and observer, and the design's wall time",
+    "bus": "codec per frame pair, channel overhead per frame, python-can virtual bus send/receive",
+    "rig": "the default scenario in lockstep against simulate_fmu, start-up time, real-time lateness",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench_name", metavar="NAME", required=True)
+    for name, help_text in BENCHMARKS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        importlib.import_module(f"bench.{name}").add_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    return int(importlib.import_module(f"bench.{args.bench_name}").run(args) or 0)

@@ -1,0 +1,1 @@
+"""The CAN link: DBC frames, codec (quantisation, alive counter, CRC-8), frame timing, channel model, buses."""

@@ -1,0 +1,83 @@
+"""The `cartpole-hil` command line.
+
+Each subcommand lives in a module that provides ``add_arguments(parser)`` and ``run(args) -> int`` and imports
+its heavy dependencies inside ``run`` so that start-up stays fast. This module only dispatches and turns the
+project's errors into one ``error: ...`` line with exit code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from hil.errors import CartpoleError
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "build-fmu": ("plant_fmu.cli", "build the CartPole FMI 2.0 FMU (cached by a hash of its sources)"),
+    "simulate": ("plant_fmu.cli_simulate", "simulate the FMU alone (free swing or forced) and print the final state"),
+    "design": ("controller.cli", "design the LQR, T-S fuzzy PDC and ref [11] gains and write gains.json"),
+    "run": ("hil.cli_run", "run a HIL scenario: plant FMU, CAN bus and controller firmware together"),
+    "plant": ("hil.cli_nodes", "run the plant node alone in real time on a python-can bus"),
+    "controller": ("hil.cli_nodes", "run the controller node alone in real time on a python-can bus"),
+    "view": ("hil.cli_view", "open a run's recording.rrd in the rerun viewer"),
+    "paper": ("hil.cli_paper", "reproduce the paper's tables and figures and write report.md"),
+    "bench": ("bench.cli", "run a benchmark: fmu, controller, bus or rig"),
+}
+
+
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    """Build the parser; only the selected command's module is imported (keeps start-up fast)."""
+    parser = argparse.ArgumentParser(
+        prog="cartpole-hil",
+        description="Virtual hardware-in-the-loop rig for an inverted pendulum on a cart.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module_name, _command=name)
+        if name == selected:
+            module = importlib.import_module(module_name)
+            add = getattr(module, f"add_arguments_{_ident(name)}", None) or module.add_arguments
+            add(p)
+    return parser
+
+
+def _ident(name: str) -> str:
+    return name.replace("-", "_")
+
+
+def _selected_command(argv: Sequence[str]) -> str | None:
+    for token in argv:
+        if token in COMMANDS:
+            return token
+        if not token.startswith("-"):
+            return None
+    return None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_selected_command(argv))
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(args._module)
+    runner = getattr(module, f"run_{_ident(args._command)}", None) or module.run
+    try:
+        return int(runner(args) or 0)
+    except CartpoleError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
