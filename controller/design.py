@@ -1,0 +1,264 @@
+"""Offline design: LQR (Eq. 9-16), T-S fuzzy PDC gains from the LMIs (21), and the ref [11] controller.
+
+The gains document (``design()``) is plain JSON: ``lqr.K``, ``ts.F`` (16 x 2), ``ts.S``, ``ts.bounds``,
+``ref11.F`` (16 x 4), ``ref11.bounds``, ``plant`` (for z1 and the ESO input gain), ``design_inputs`` and
+``version`` (a hash of the inputs). See controller/DESIGN.md for the choices.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller import fuzzy
+from hil.errors import ConfigError, DesignError
+from plant_fmu.reference import PlantParams
+
+FORMAT = 1
+SOLVERS = ("CLARABEL", "SCS")
+
+
+@dataclass(frozen=True)
+class DesignConfig:
+    """Inputs of the design; validated on construction.
+
+    phi_max, phi_dot_max : the T-S operating region |phi| <= phi_max, |phi_dot| <= phi_dot_max. The defaults
+        (pi/4 rad, 4 rad/s) cover the paper's runs from pi/9 (peak |phi_dot| about 1.2 rad/s) with margin.
+    decay_rate : alpha >= 0; the LMIs then certify V_dot <= -2 alpha V for every rule pair.
+    u_ts_max : bound (N) on |F_m x_bar| over the certified ellipsoid; keeps the LMI gains moderate.
+    ref11_M, ref11_N : LQR weights of each rule of the ref [11] controller (the paper's M and N by default).
+    """
+
+    params: PlantParams = field(default_factory=PlantParams)
+    lqr_M: tuple[float, float, float, float] = (50.0, 1.0, 50.0, 1.0)
+    lqr_N: float = 1.0
+    phi_max: float = math.pi / 4
+    phi_dot_max: float = 4.0
+    decay_rate: float = 0.0
+    u_ts_max: float = 20.0
+    ref11_M: tuple[float, float, float, float] = (50.0, 1.0, 50.0, 1.0)
+    ref11_N: float = 1.0
+    solver: str = "CLARABEL"
+    lmi_margin: float = 1e-6
+
+    def __post_init__(self) -> None:
+        def positive(name: str, value: float) -> None:
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"design.{name} must be a positive number, got {value!r}")
+
+        for name in ("lqr_N", "phi_dot_max", "u_ts_max", "ref11_N", "lmi_margin"):
+            positive(name, getattr(self, name))
+        positive("phi_max", self.phi_max)
+        if self.phi_max >= math.pi / 2:
+            raise ConfigError(f"design.phi_max must be below pi/2 (cos phi > 0 in the T-S model), got {self.phi_max!r}")
+        if not (math.isfinite(self.decay_rate) and self.decay_rate >= 0):
+            raise ConfigError(f"design.decay_rate must be >= 0, got {self.decay_rate!r}")
+        for name in ("lqr_M", "ref11_M"):
+            m = getattr(self, name)
+            if len(m) != 4 or any(not (math.isfinite(v) and v >= 0) for v in m):
+                raise ConfigError(f"design.{name} must be 4 non-negative numbers, got {m!r}")
+        if self.solver.upper() not in SOLVERS:
+            raise ConfigError(f"design.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        for name in ("m_p", "m_c", "l", "g"):
+            positive(f"params.{name}", getattr(self.params, name))
+
+    def as_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["params"] = dataclasses.asdict(self.params)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    def digest(self) -> str:
+        blob = json.dumps({"format": FORMAT, **self.as_dict()}, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def linearize_plant(p: PlantParams) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of Eq. 4-5 at the upright equilibrium; from plant_fmu.reference when it provides it."""
+    from plant_fmu import reference
+
+    a, b = reference.linearize(p)
+    return np.asarray(a, float), np.asarray(b, float).reshape(4, 1)
+
+
+def lqr_gain(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: float) -> np.ndarray:
+    """K of u = -K x from the continuous algebraic Riccati equation."""
+    from scipy.linalg import solve_continuous_are
+
+    p = solve_continuous_are(a, b, q, np.array([[r]]))
+    return (b.T @ p / r).ravel()
+
+
+def _blocks(a_list, b_list, s, h_list, alpha):
+    """LMI blocks of (21): diagonal G_mm and pairwise G_mn + G_nm (m < n), with the decay term."""
+    out = []
+    n = len(a_list)
+    for m in range(n):
+        for k in range(m, n):
+            g = a_list[m] @ s - b_list[m] @ h_list[k] + a_list[k] @ s - b_list[k] @ h_list[m]
+            if m == k:
+                g = g / 2
+            g = g + g.T + (2 * alpha * s if m == k else 4 * alpha * s)
+            out.append(((m, k), g))
+    return out
+
+
+def solve_pdc_lmis(cfg: DesignConfig, z_min: list[float], z_max: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Solve the LMIs (21) for S > 0 and H_m; F_m = H_m S^-1.
+
+    Besides (21): the ellipsoid x_bar' S^-1 x_bar <= 1 (invariant, certified) lies inside the operating region
+    (S_11 <= phi_max^2, S_22 <= phi_dot_max^2) so the T-S model is exact on it, |F_m x_bar| <= u_ts_max on it,
+    and log det S is maximised. Every block is re-checked with numpy before the result is accepted.
+    """
+    import cvxpy as cp
+
+    p = cfg.params
+    mats = [fuzzy.ts_matrices(fuzzy.corner(m, z_min, z_max), p) for m in range(fuzzy.N_RULES)]
+    a_list = [a for a, _ in mats]
+    b_list = [b for _, b in mats]
+    s = cp.Variable((2, 2), symmetric=True)
+    h = [cp.Variable((1, 2)) for _ in range(fuzzy.N_RULES)]
+    eps = cfg.lmi_margin
+    eye = np.eye(2)
+    cons = [s >> eps * eye, s[0, 0] <= cfg.phi_max ** 2, s[1, 1] <= cfg.phi_dot_max ** 2]
+    for _, g in _blocks(a_list, b_list, s, h, cfg.decay_rate):
+        cons.append((g + g.T) / 2 << -eps * eye)
+    for hm in h:
+        cons.append(cp.bmat([[s, hm.T], [hm, np.array([[cfg.u_ts_max ** 2]])]]) >> 0)
+    prob = cp.Problem(cp.Maximize(cp.log_det(s)), cons)
+    where = f"region |phi| <= {cfg.phi_max:g} rad, |phi_dot| <= {cfg.phi_dot_max:g} rad/s, decay rate {cfg.decay_rate:g}"
+    try:
+        prob.solve(solver=cfg.solver.upper())
+    except cp.error.SolverError as exc:
+        raise DesignError(f"LMI solver {cfg.solver} failed for {where}: {exc}") from None
+    if prob.status not in ("optimal", "optimal_inaccurate") or s.value is None:
+        raise DesignError(f"T-S PDC LMIs are {prob.status} for {where}")
+    s_val = np.array(s.value)
+    h_val = [np.array(hm.value) for hm in h]
+    check_pdc_solution(a_list, b_list, s_val, h_val, cfg.decay_rate, where)
+    f = np.vstack([hm @ np.linalg.inv(s_val) for hm in h_val])
+    return s_val, f
+
+
+def check_pdc_solution(a_list, b_list, s: np.ndarray, h_list, alpha: float, where: str = "") -> None:
+    """Independent numpy check: S > 0 and every LMI block of (21) strictly negative definite."""
+    s = (s + s.T) / 2
+    if np.linalg.eigvalsh(s).min() <= 0:
+        raise DesignError(f"LMI solution rejected: S is not positive definite ({where})")
+    for (m, k), g in _blocks(a_list, b_list, s, h_list, alpha):
+        top = np.linalg.eigvalsh((g + g.T) / 2).max()
+        if top >= 0:
+            raise DesignError(f"LMI solution rejected: block ({m}, {k}) has eigenvalue {top:.3g} >= 0 ({where})")
+
+
+def design(cfg: DesignConfig | None = None) -> dict[str, Any]:
+    """Design all gains and return the JSON-serialisable gains document."""
+    cfg = cfg or DesignConfig()
+    t0 = time.perf_counter()
+    p = cfg.params
+    a, b = linearize_plant(p)
+    k = lqr_gain(a, b, np.diag(cfg.lqr_M), cfg.lqr_N)
+    z_min, z_max = fuzzy.premise_bounds(p, cfg.phi_max, cfg.phi_dot_max)
+    s, f = solve_pdc_lmis(cfg, z_min, z_max)
+    q11 = np.diag(cfg.ref11_M)
+    f11 = []
+    for m in range(fuzzy.N_RULES):
+        am, bm = fuzzy.ts4_matrices(fuzzy.corner(m, z_min, z_max), p)
+        f11.append(lqr_gain(am, bm, q11, cfg.ref11_N).tolist())
+    bounds = {f"z{i + 1}": [z_min[i], z_max[i]] for i in range(4)}
+    return {
+        "format": FORMAT,
+        "version": cfg.digest(),
+        "plant": dataclasses.asdict(p),
+        "lqr": {"K": k.tolist()},
+        "ts": {"F": f.tolist(), "S": s.tolist(), "bounds": bounds, "decay_rate": cfg.decay_rate},
+        "ref11": {"F": f11, "bounds": bounds},
+        "design_inputs": cfg.as_dict(),
+        "solve_time_s": time.perf_counter() - t0,
+    }
+
+
+def cache_dir() -> Path:
+    """$CARTPOLE_HIL_CACHE, or ~/.cache/cartpole-hil."""
+    env = os.environ.get("CARTPOLE_HIL_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "cartpole-hil"
+
+
+def cached_design(cfg: DesignConfig | None = None) -> dict[str, Any]:
+    """design(cfg), cached on disk by the hash of cfg (a corrupt cache entry is re-solved)."""
+    cfg = cfg or DesignConfig()
+    path = cache_dir() / f"gains-{cfg.digest()}.json"
+    if path.exists():
+        try:
+            return load_gains(path)
+        except ConfigError:
+            pass
+    doc = design(cfg)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    save_gains(doc, tmp)
+    os.replace(tmp, path)
+    return doc
+
+
+def save_gains(doc: dict[str, Any], path: str | os.PathLike) -> None:
+    """Write the gains document as JSON."""
+    Path(path).write_text(json.dumps(doc, indent=1) + "\n")
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _matrix(doc: dict, dotted: str, rows: int, cols: int) -> None:
+    """Check that doc[dotted] is a list of `rows` numbers (cols = 0) or a rows x cols list of lists."""
+    node: Any = doc
+    for key in dotted.split("."):
+        if not isinstance(node, dict) or key not in node:
+            raise ConfigError(f"gains file: missing key {dotted!r}")
+        node = node[key]
+    ok = isinstance(node, list) and len(node) == rows
+    if ok and cols == 0:
+        ok = all(_finite(v) for v in node)
+    elif ok:
+        ok = all(isinstance(r, list) and len(r) == cols and all(_finite(v) for v in r) for r in node)
+    if not ok:
+        shape = f"{rows} x {cols}" if cols else f"{rows} numbers"
+        raise ConfigError(f"gains file: key {dotted!r} must be {shape} of finite numbers, got {str(node)[:60]}")
+
+
+def validate_gains(doc: Any) -> dict[str, Any]:
+    """Check the shape of a gains document; ConfigError naming the first bad key."""
+    if not isinstance(doc, dict):
+        raise ConfigError("gains file: top level must be an object")
+    _matrix(doc, "lqr.K", 4, 0)
+    _matrix(doc, "ts.F", fuzzy.N_RULES, 2)
+    _matrix(doc, "ts.S", 2, 2)
+    _matrix(doc, "ref11.F", fuzzy.N_RULES, 4)
+    for section in ("ts", "ref11"):
+        for i in range(1, 5):
+            _matrix(doc, f"{section}.bounds.z{i}", 2, 0)
+            lo, hi = doc[section]["bounds"][f"z{i}"]
+            if not lo < hi:
+                raise ConfigError(f"gains file: key '{section}.bounds.z{i}' needs min < max, got {[lo, hi]}")
+    for name in ("m_p", "m_c", "l", "g"):
+        v = doc.get("plant", {}).get(name) if isinstance(doc.get("plant"), dict) else None
+        if not (isinstance(v, (int, float)) and v > 0):
+            raise ConfigError(f"gains file: key 'plant.{name}' must be a positive number, got {v!r}")
+    return doc
+
+
+def load_gains(path: str | os.PathLike) -> dict[str, Any]:
+    """Read and validate a gains document."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"gains file {str(path)!r}: {exc}") from None
+    return validate_gains(doc)
