@@ -1,0 +1,103 @@
+"""The continuous-time closed loop used as the paper's condition: reference plant + law (+ observer ODEs).
+
+No bus, no sampling: the law sees the exact x, x_dot and phi, and either the exact phi_dot (observer "none")
+or the observer's estimate xh2; the observer ODEs (controller.observers) are integrated with the plant by
+solve_ivp (RK45, rtol 1e-9, atol 1e-11). The run stops early if the pendulum falls (|phi| >= pi/2).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from controller import observers as obs
+from controller.laws import OBSERVERS, make_law
+from hil.errors import ConfigError
+
+OBSERVER_INITS = ("zero", "measured")
+
+
+def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, Any] | None = None,
+                         phi0: float = math.pi / 9, x0: float = 0.0, duration: float = 10.0,
+                         d_fn: Callable[[float], float] | None = None, params=None,
+                         observer_init: str = "zero", sample_dt: float = 1e-3) -> dict[str, np.ndarray]:
+    """Simulate the closed loop from [x0, 0, phi0, 0] and sample it every `sample_dt`.
+
+    Parameters
+    ----------
+    law, observer : one of controller.laws.LAWS / OBSERVERS.
+    gains : a gains document; default ``cached_design()`` for `params`.
+    d_fn : disturbance force d(t) in N (added by the reference plant); None for none.
+    params : PlantParams of the simulated plant (default the paper's values).
+    observer_init : "zero" (the paper: xh = 0) or "measured" (xh1 = phi0, the rest 0).
+
+    Returns
+    -------
+    dict with arrays t, x, x_dot, phi, phi_dot, phi_dot_hat, u, and ``fell`` (a 0-d bool array).
+    """
+    from scipy.integrate import solve_ivp
+
+    from plant_fmu import reference
+
+    if observer not in OBSERVERS:
+        raise ConfigError(f"controller.observer must be one of {', '.join(OBSERVERS)}, got {observer!r}")
+    if observer_init not in OBSERVER_INITS:
+        raise ConfigError(f"observer_init must be one of {', '.join(OBSERVER_INITS)}, got {observer_init!r}")
+    if not (duration > 0 and sample_dt > 0):
+        raise ConfigError(f"duration and sample_dt must be positive, got {duration!r}, {sample_dt!r}")
+    p = params or reference.PlantParams()
+    if gains is None:
+        from controller.design import DesignConfig, cached_design
+
+        gains = cached_design(DesignConfig(params=p))
+    u_of = make_law(law, gains)
+    gp = gains["plant"]
+    m_p, m_c, l = gp["m_p"], gp["m_c"], gp["l"]
+    d_of = d_fn or (lambda t: 0.0)
+
+    def control(s: np.ndarray) -> tuple[float, float]:
+        est = s[5] if observer != "none" else s[3]
+        return u_of(s[0], s[1], s[2], est), est
+
+    def rhs(t: float, s: np.ndarray) -> list[float]:
+        u, _ = control(s)
+        dx = list(reference.derivatives(s[0], s[1], s[2], s[3], u, d_of(t), p))
+        if observer == "hoicd":
+            dx += obs.hoicd_rhs(s[4:7], s[2])
+        elif observer == "eso":
+            dx += obs.eso_rhs(s[4:7], s[2], obs.eso_input_gain(s[2], m_p, m_c, l) * u)
+        return dx
+
+    def fallen(t: float, s: np.ndarray) -> float:
+        return math.pi / 2 - abs(s[2])
+
+    fallen.terminal = True
+    s0 = [x0, 0.0, phi0, 0.0]
+    if observer != "none":
+        s0 += [phi0 if observer_init == "measured" else 0.0, 0.0, 0.0]
+    t_eval = np.arange(0.0, duration + sample_dt / 2, sample_dt)
+    sol = solve_ivp(rhs, (0.0, float(t_eval[-1])), s0, t_eval=t_eval, rtol=1e-9, atol=1e-11, events=fallen,
+                    max_step=sample_dt if d_fn is not None else np.inf)
+    y = sol.y
+    u_est = np.array([control(y[:, i]) for i in range(y.shape[1])]).reshape(-1, 2)
+    return {"t": sol.t, "x": y[0], "x_dot": y[1], "phi": y[2], "phi_dot": y[3], "phi_dot_hat": u_est[:, 1],
+            "u": u_est[:, 0], "fell": np.array(sol.status == 1)}
+
+
+def stabilizes(law: str, phi0: float, *, gains: dict[str, Any] | None = None, duration: float = 20.0,
+               tol_phi: float = 1e-3, tol_x: float = 1e-2) -> bool:
+    """True when the law brings [0, 0, phi0, 0] (exact states) to |phi| < tol_phi and |x| < tol_x by `duration`."""
+    r = simulate_closed_loop(law, gains=gains, phi0=phi0, duration=duration, sample_dt=0.01)
+    return bool(not r["fell"] and abs(r["phi"][-1]) < tol_phi and abs(r["x"][-1]) < tol_x
+                and np.all(np.isfinite(r["x"])))
+
+
+def region_of_attraction(law: str, *, gains: dict[str, Any] | None = None, hi: float = math.pi / 2,
+                         tol: float = 1e-3) -> float:
+    """Largest phi0 (rad, phi_dot0 = 0) the law stabilises, by bisection on [0, hi] (assumes one interval)."""
+    lo = 0.0
+    while hi - lo > tol:
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if stabilizes(law, mid, gains=gains) else (lo, mid)
+    return lo
