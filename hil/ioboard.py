@@ -1,0 +1,80 @@
+"""The plant-side I/O board: encoder sampling, force DAC with zero-order hold, motor driver watchdog.
+
+It is the plant's half of the CAN link: it turns FMU outputs into EncoderAngle frames (quantised to encoder
+counts by the codec, which takes the scaling from the DBC) and ForceCommand frames into the FMU input ``u``.
+"""
+from __future__ import annotations
+
+import math
+
+from bus.codec import (MODE_RUN, RX_OK, CodecConfig, EncoderTx, ForceRx, FrameLayout)
+
+
+class IoBoard:
+    """Encoder interface and motor driver of the rig.
+
+    Parameters
+    ----------
+    codec : frame scaling (encoder counts per revolution, cart encoder and force resolution).
+    u_max : the motor driver's force limit (N); the applied force saturates there.
+    dac_lsb_n : the DAC's resolution (N); the applied force is rounded to it (0 = no extra rounding).
+    watchdog_s : with no valid ForceCommand for this long the driver applies zero force.
+    """
+
+    def __init__(self, codec: CodecConfig, *, u_max: float, dac_lsb_n: float, watchdog_s: float) -> None:
+        layout = FrameLayout.load(codec)
+        self.encoder_id = layout.encoder_id
+        self.force_id = layout.force_id
+        self._tx = EncoderTx(layout)
+        self._rx = ForceRx(layout)
+        self.u_max = float(u_max)
+        self.dac_lsb_n = float(dac_lsb_n)
+        self.watchdog_s = float(watchdog_s)
+        self.u_cmd = 0.0          # last valid command as received
+        self.u_applied = 0.0      # what the driver puts on the FMU input u
+        self._last_valid_t = -math.inf
+        self.watchdog_trips = 0
+        self.frames_rejected = 0
+        self.frames_accepted = 0
+
+    def sample(self, x: float, phi: float, end_stop: bool = False) -> bytes:
+        """Sample the encoders and return an EncoderAngle payload."""
+        return self._tx.pack(phi, x, end_stop)
+
+    @property
+    def encoder_saturations(self) -> int:
+        return self._tx.saturations
+
+    def on_force_frame(self, data: bytes, t: float) -> int:
+        """Handle a received ForceCommand payload at time t; returns the codec's receive status."""
+        status = self._rx.unpack(data)
+        if status != RX_OK:
+            self.frames_rejected += 1
+            return status
+        self.frames_accepted += 1
+        self._last_valid_t = t
+        self.u_cmd = self._rx.force if self._rx.mode == MODE_RUN else 0.0
+        self.u_applied = self._dac(self.u_cmd)
+        return status
+
+    def check_watchdog(self, t: float) -> float:
+        """The driver's watchdog at time t; returns the force to apply from t on."""
+        if self.u_applied != 0.0 and t - self._last_valid_t > self.watchdog_s:
+            self.u_applied = 0.0
+            self.watchdog_trips += 1
+        return self.u_applied
+
+    def deadline(self) -> float:
+        """Time at which the watchdog trips if no valid command arrives (inf when nothing to trip)."""
+        return self._last_valid_t + self.watchdog_s if self.u_applied != 0.0 else math.inf
+
+    def _dac(self, u: float) -> float:
+        if not math.isfinite(u):
+            return 0.0
+        if u > self.u_max:
+            u = self.u_max
+        elif u < -self.u_max:
+            u = -self.u_max
+        if self.dac_lsb_n > 0.0:
+            u = round(u / self.dac_lsb_n) * self.dac_lsb_n
+        return u

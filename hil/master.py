@@ -1,0 +1,275 @@
+"""The co-simulation master: a discrete-event schedule in simulated time, in lockstep or paced to the wall clock.
+
+Events are sensor ticks (the I/O board samples the FMU and sends EncoderAngle), frame deliveries (the channel
+model says when a frame arrives), controller ticks (the firmware reads what arrived and sends ForceCommand),
+the motor driver's watchdog and disturbance samples. The FMU is stepped with fmi2DoStep from one event time
+to the next (FMI 2.0 allows variable communication steps), so delays are exact and a run is deterministic
+for a given scenario and seed. Ties are handled in a fixed order: deliveries, watchdog, disturbance, sensor,
+controller.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.errors import CartpoleError
+from hil.recorder import RunBuffers
+from hil.scenario import Scenario
+
+INF = math.inf
+LATE_MISS_S = 0.5e-3  # a real-time tick later than this is a deadline miss
+
+
+@dataclass
+class RunResult:
+    """What a run leaves: metrics (metrics.json keys), the trace columns and the output folder."""
+
+    metrics: dict[str, Any]
+    trace: dict[str, Any]
+    out_dir: Path | None
+    interrupted: bool = False
+    files: list[Path] = field(default_factory=list)
+
+
+class Rig:
+    """Plant FMU, I/O board, CAN link and firmware of one scenario, wired together."""
+
+    def __init__(self, scenario: Scenario, *, fmu_path: Path | None = None) -> None:
+        from bus.channel import ChannelConfig, LockstepLink
+        from bus.codec import CodecConfig
+        from controller.firmware import Firmware
+        from hil.ioboard import IoBoard
+        from hil.wiring import gains_for, plant_params_and_start
+        from plant_fmu.build import build_fmu
+        from plant_fmu.wrapper import FmuPlant
+
+        self.scenario = sc = scenario
+        self.codec = CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
+                                 force_lsb_n=sc["actuator.force_lsb_n"])
+        params, start = plant_params_and_start(sc)
+        self.plant = FmuPlant(fmu_path or build_fmu(), params=params, start=start)
+        try:
+            self.io = IoBoard(self.codec, u_max=sc["actuator.u_max"], dac_lsb_n=sc["actuator.dac_lsb_n"],
+                              watchdog_s=sc["actuator.watchdog_s"])
+            self.gains = gains_for(sc)
+            self.now = 0.0
+            self.firmware = Firmware(
+                self.gains, law=sc["controller.law"], observer=sc["controller.observer"],
+                period_s=sc["controller.period_s"], codec=self.codec, u_max=sc["actuator.u_max"],
+                timeout_s=sc["controller.timeout_s"], rearm_frames=sc["controller.rearm_frames"],
+                clock=self._clock)
+            self.link = LockstepLink(ChannelConfig(
+                bitrate=sc["bus.bitrate"], latency_s=sc["bus.latency_s"], jitter_s=sc["bus.jitter_s"],
+                drop_rate=sc["bus.drop_rate"], burst_drop_rate=sc["bus.burst_drop_rate"],
+                burst_length=sc["bus.burst_length"], bit_error_rate=sc["bus.bit_error_rate"],
+                payload_fault_rate=sc["bus.payload_fault_rate"], seed=sc["run.seed"]))
+        except BaseException:
+            self.plant.close()
+            raise
+
+    def _clock(self) -> float:
+        return self.now
+
+    def close(self) -> None:
+        self.link.shutdown() if hasattr(self.link, "shutdown") else self.link.close()
+        self.plant.close()
+
+
+def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: bool = True,
+                 progress: bool = False, fmu_path: Path | None = None) -> RunResult:
+    """Run a scenario and, with ``out_dir``, write its recording, CAN log, trace, metrics and scenario.
+
+    Returns when the run completes or is interrupted (Ctrl-C): in both cases the files are complete and
+    readable, and ``RunResult.interrupted`` says which.
+    """
+    from hil import outputs
+
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        scenario.save(out_dir / "scenario.toml")
+    wall0 = time.perf_counter()
+    rig = Rig(scenario, fmu_path=fmu_path)
+    log = outputs.open_can_log(scenario, out_dir) if (out_dir is not None and record) else None
+    buffers = RunBuffers()
+    loop = _Loop(rig, buffers, log, progress=progress)
+    interrupted = False
+    try:
+        loop.run()
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if log is not None:
+            log.stop()
+        rig_stats = loop.stats()
+        rig.close()
+    wall = time.perf_counter() - wall0
+    arrays = buffers.arrays()
+    metrics = outputs.compute_metrics(scenario, arrays, rig_stats, wall_time_s=wall, interrupted=interrupted)
+    files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record) \
+        if out_dir is not None else []
+    return RunResult(metrics=metrics, trace=arrays, out_dir=out_dir, interrupted=interrupted, files=files)
+
+
+class _Loop:
+    """The event loop itself, kept in one method with local variables for speed."""
+
+    def __init__(self, rig: Rig, buffers: RunBuffers, log: Any, *, progress: bool) -> None:
+        self.rig = rig
+        self.buffers = buffers
+        self.log = log
+        self.progress = progress
+        self.lateness: list[float] = []
+        self.sent = 0
+        self.delivered = 0
+        self.rejected_plant = 0
+        self.sim_time = 0.0
+
+    def stats(self) -> dict[str, Any]:
+        ch = self.rig.link.channel
+        return {
+            "frames_sent": self.sent,
+            "frames_delivered": self.delivered,
+            "frames_dropped": ch.frames_dropped,
+            "frames_rejected": self.rig.firmware.frames_rejected + self.rig.io.frames_rejected,
+            "frames_corrupted": getattr(ch, "frames_corrupted", 0),
+            "retransmissions": getattr(ch, "retransmissions", 0),
+            "busy_time_s": ch.busy_time_s,
+            "latencies": self.buffers.frame_latency,
+            "lateness": self.lateness,
+            "sim_time_s": self.sim_time,
+            "watchdog_trips": self.rig.io.watchdog_trips,
+            "encoder_saturations": self.rig.io.encoder_saturations,
+            "firmware": {k: getattr(self.rig.firmware, k) for k in
+                         ("crc_errors", "counter_errors", "timeouts", "frames_ok", "frames_rejected")
+                         if hasattr(self.rig.firmware, k)},
+        }
+
+    def run(self) -> None:
+        from hil.disturbance import white_noise_samples
+
+        rig, sc, buf = self.rig, self.rig.scenario, self.buffers
+        plant, io, fw, link = rig.plant, rig.io, rig.firmware, rig.link
+        t_end = sc["run.duration_s"]
+        ts, tc = sc["sensor.period_s"], sc["controller.period_s"]
+        phase = sc["controller.phase"] * tc
+        realtime = sc["run.mode"] == "realtime"
+        spin_s = sc["run.spin_s"]
+        if sc["disturbance.kind"] == "white":
+            d_step = sc["disturbance.sample_s"]
+            d_samples = white_noise_samples(sc["disturbance.power"], d_step, t_end, sc["run.seed"]).tolist()
+        else:
+            d_step, d_samples = INF, [0.0]
+        enc_id, force_id = io.encoder_id, io.force_id
+        col = buf.columns
+        c_t, c_x, c_xd, c_p, c_pd = col["t"], col["x"], col["x_dot"], col["phi"], col["phi_dot"]
+        c_pm, c_pdh, c_uc, c_ua = col["phi_meas"], col["phi_dot_hat"], col["u_cmd"], col["u_applied"]
+        c_xm, c_xdh, c_d, c_st = col["x_meas"], col["x_dot_hat"], col["d"], col["state"]
+        c_sent, c_del, c_drop, c_rej = col["sent"], col["delivered"], col["dropped"], col["rejected"]
+        f_t, f_lat = buf.frame_t, buf.frame_latency
+        channel = link.channel
+        log = self.log
+        lateness = self.lateness
+        bar = _progress_bar(t_end) if self.progress else None
+
+        k_s = k_c = k_d = 0
+        t_sensor, t_ctrl = 0.0, phase
+        t_dist = 0.0 if d_samples else INF
+        d = d_set = u = 0.0
+        plant.set_inputs(0.0, 0.0)
+        wall0 = time.perf_counter()
+        epoch0 = time.time()
+        next_bar = 0.0
+        while True:
+            t_deliver = link.next_event_time()
+            t_watch = io.deadline()
+            t = min(t_sensor, t_ctrl, t_deliver, t_watch, t_dist)
+            if t > t_end + 1e-12:
+                break
+            if realtime:
+                _wait_until(wall0 + t, spin_s)
+            if t > plant.time:
+                plant.do_step(t - plant.time)
+            rig.now = t
+            self.sim_time = t
+            if t_deliver <= t:
+                for dl in link.advance(t):
+                    msg = dl.message
+                    self.delivered += 1
+                    f_t.append(t)
+                    f_lat.append(dl.latency)
+                    if realtime:
+                        msg.timestamp = epoch0 + t
+                    if log is not None:
+                        log.on_message_received(msg)
+                # each node reads its bus, as its receive interrupt would
+                while (msg := link.recv("plant")) is not None:
+                    if msg.arbitration_id == force_id:
+                        io.on_force_frame(bytes(msg.data), t)
+                while (msg := link.recv("controller")) is not None:
+                    fw.receive(msg.arbitration_id, bytes(msg.data))
+            if t_watch <= t:
+                io.check_watchdog(t)
+            if t_dist <= t:
+                d = d_samples[k_d] if k_d < len(d_samples) else 0.0
+                k_d += 1
+                t_dist = k_d * d_step if k_d < len(d_samples) else INF
+            if io.u_applied != u or d != d_set:
+                u, d_set = io.u_applied, d
+                plant.set_inputs(u, d)
+            if t_sensor <= t:
+                x, _, phi, _ = plant.read()
+                data = io.sample(x, phi, bool(getattr(plant, "at_stop", False)))
+                link.send("plant", t, can.Message(arbitration_id=enc_id, data=data, is_extended_id=False,
+                                                  timestamp=t))
+                self.sent += 1
+                k_s += 1
+                t_sensor = k_s * ts
+            if t_ctrl <= t:
+                if realtime:
+                    lateness.append(time.perf_counter() - (wall0 + t))
+                for can_id, data in fw.tick(t):
+                    link.send("controller", t, can.Message(arbitration_id=can_id, data=data,
+                                                           is_extended_id=False, timestamp=t))
+                    self.sent += 1
+                x, x_dot, phi, phi_dot = plant.read()
+                c_t.append(t); c_x.append(x); c_xd.append(x_dot); c_p.append(phi); c_pd.append(phi_dot)
+                c_pm.append(fw.phi_meas); c_pdh.append(fw.phi_dot_hat); c_uc.append(fw.u_cmd)
+                c_ua.append(io.u_applied); c_xm.append(fw.x_meas); c_xdh.append(fw.x_dot_hat)
+                c_d.append(d); c_st.append(fw.state)
+                c_sent.append(self.sent); c_del.append(self.delivered)
+                c_drop.append(channel.frames_dropped); c_rej.append(fw.frames_rejected + io.frames_rejected)
+                k_c += 1
+                t_ctrl = phase + k_c * tc
+                if bar is not None and t >= next_bar:
+                    bar.update(t - bar.n)
+                    next_bar = t + 0.01 * t_end
+        if bar is not None:
+            bar.update(max(0.0, t_end - bar.n))
+            bar.close()
+
+
+def _wait_until(deadline: float, spin_s: float) -> None:
+    """Sleep until shortly before the deadline, then spin (time.sleep alone wakes up to ms late)."""
+    remaining = deadline - time.perf_counter()
+    if remaining > spin_s:
+        time.sleep(remaining - spin_s)
+    while time.perf_counter() < deadline:
+        pass
+
+
+def _progress_bar(total: float) -> Any:
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return None
+    return tqdm(total=total, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}]",
+                leave=False)
+
+
+__all__ = ["RunResult", "Rig", "run_scenario", "CartpoleError"]

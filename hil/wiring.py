@@ -1,0 +1,32 @@
+"""From a scenario to the pieces' own configuration objects (plant parameters, gains)."""
+from __future__ import annotations
+
+from typing import Any
+
+from hil.scenario import Scenario
+
+PLANT_PARAMETERS = ("m_p", "m_c", "l", "g", "b_cart", "b_pivot", "track_limit")
+PLANT_START = ("x0", "x_dot0", "phi0", "phi_dot0")
+
+
+def plant_params_and_start(sc: Scenario) -> tuple[dict[str, float], dict[str, float]]:
+    plant = sc.section("plant")
+    return ({k: float(plant[k]) for k in PLANT_PARAMETERS}, {k: float(plant[k]) for k in PLANT_START})
+
+
+def reference_params(sc: Scenario) -> Any:
+    """The scenario's plant as the Python reference model's parameters (what the controller is designed for)."""
+    from plant_fmu.reference import PlantParams
+
+    p = sc.section("plant")
+    return PlantParams(m_p=p["m_p"], m_c=p["m_c"], l=p["l"], g=p["g"], b_cart=p["b_cart"], b_pivot=p["b_pivot"])
+
+
+def gains_for(sc: Scenario) -> dict[str, Any]:
+    """The gains document of a scenario: its gains.json, or the cached design for its plant."""
+    from controller.design import DesignConfig, cached_design, load_gains
+
+    path = sc["controller.gains"]
+    if path:
+        return load_gains(path)
+    return cached_design(DesignConfig(params=reference_params(sc)))
