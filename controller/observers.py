@@ -159,3 +159,24 @@ class Eso:
         self._y, self._b = y, b_new
         return self._x2
 
+
+
+class BackwardDifference:
+    """(y_k - y_(k-1)) / T: the firmware's derivative when no observer is selected (0 on the first sample)."""
+
+    __slots__ = ("period_s", "_y", "_primed", "_d")
+
+    def __init__(self, period_s: float) -> None:
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ConfigError(f"observer period_s must be positive, got {period_s!r}")
+        self.period_s = period_s
+        self.reset(0.0)
+
+    def reset(self, y0: float = 0.0) -> None:
+        self._y, self._primed, self._d = float(y0), False, 0.0
+
+    def update(self, y: float, u: float = 0.0) -> float:
+        if self._primed:
+            self._d = (y - self._y) / self.period_s
+        self._y, self._primed = y, True
+        return self._d

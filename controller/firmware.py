@@ -1,0 +1,163 @@
+"""Embedded-style controller firmware: sees only CAN frames (via bus.codec) and a fixed-rate tick.
+
+``receive`` is the RX interrupt: it checks length, CRC and alive counter (EncoderRx), counts faults and keeps
+the latest valid measurement with its arrival time. ``tick`` is the periodic task:
+
+    INIT --first valid frame--> RUN --no valid frame for timeout_s--> SAFE --rearm_frames good in a row--> RUN
+
+In INIT and SAFE the command is 0 N with Mode = SAFE. On (re)entering RUN the observers restart (at zero or at
+the measurement, ``observer_init``). In RUN: observers, law, non-finite -> 0 N and a fault (observers
+restarted), saturation at +-u_max. Every tick returns the ForceCommand frame; every status_period_s the
+ControllerStatus frame too. Gains are turned into plain-float closures once; the tick uses no numpy.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable
+
+from bus.codec import (MODE_RUN, MODE_SAFE, RX_BAD_CRC, RX_COUNTER_REPEAT, RX_COUNTER_SKIP, RX_OK,
+                       CodecConfig, EncoderRx, ForceTx, FrameLayout, StatusTx)
+from controller.design import validate_gains
+from controller.laws import LAWS, OBSERVERS, make_law
+from controller.observers import BackwardDifference, Eso, Hoicd
+from hil.errors import ConfigError
+
+STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
+OBSERVER_INITS = ("zero", "measured")
+
+
+class Firmware:
+    """The controller node's firmware.
+
+    Parameters
+    ----------
+    gains : a gains document (controller.design); validated once.
+    law, observer : one of controller.laws.LAWS / OBSERVERS ("none": backward difference of phi).
+    period_s : tick period (also the observers' sample time).
+    codec : quantisation and counter settings shared with the plant side.
+    u_max : output saturation, N.
+    timeout_s : SAFE after this long without a valid encoder frame.
+    rearm_frames : consecutive good frames needed to leave SAFE.
+    clock : time source for frame arrival and ticks without `t` (default time.monotonic).
+    status_period_s : period of the ControllerStatus heartbeat.
+    observer_init : "zero" (the paper) or "measured" (xh1 = first measurement).
+    """
+
+    def __init__(self, gains: dict[str, Any], *, law: str = "integrated", observer: str = "hoicd",
+                 period_s: float = 1e-3, codec: CodecConfig | None = None, u_max: float = 100.0,
+                 timeout_s: float = 0.02, rearm_frames: int = 10, clock: Callable[[], float] | None = None,
+                 status_period_s: float = 0.1, observer_init: str = "zero") -> None:
+        if law not in LAWS:
+            raise ConfigError(f"controller.law must be one of {', '.join(LAWS)}, got {law!r}")
+        if observer not in OBSERVERS:
+            raise ConfigError(f"controller.observer must be one of {', '.join(OBSERVERS)}, got {observer!r}")
+        if observer_init not in OBSERVER_INITS:
+            raise ConfigError(f"observer_init must be one of {', '.join(OBSERVER_INITS)}, got {observer_init!r}")
+        for name, value in (("period_s", period_s), ("u_max", u_max), ("timeout_s", timeout_s),
+                            ("status_period_s", status_period_s)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"controller.{name} must be a positive number, got {value!r}")
+        if isinstance(rearm_frames, bool) or not isinstance(rearm_frames, int) or rearm_frames < 1:
+            raise ConfigError(f"controller.rearm_frames must be a positive integer, got {rearm_frames!r}")
+        gains = validate_gains(gains)
+        self.law, self.observer, self.period_s = law, observer, float(period_s)
+        self.u_max, self.timeout_s, self.rearm_frames = float(u_max), float(timeout_s), rearm_frames
+        self.status_period_s, self.observer_init = float(status_period_s), observer_init
+        self._clock = clock or time.monotonic
+        self._law = make_law(law, gains)
+        p = gains["plant"]
+        if observer == "hoicd":
+            self._phi_obs = Hoicd(period_s)
+        elif observer == "eso":
+            self._phi_obs = Eso(period_s, m_p=p["m_p"], m_c=p["m_c"], l=p["l"])
+        else:
+            self._phi_obs = BackwardDifference(period_s)
+        self._x_obs = Hoicd(period_s) if observer != "none" else BackwardDifference(period_s)
+        layout = FrameLayout.load(codec)
+        self._enc_id, self._force_id, self._status_id = layout.encoder_id, layout.force_id, layout.status_id
+        self._rx, self._force_tx, self._status_tx = EncoderRx(layout), ForceTx(layout), StatusTx(layout)
+        self.state = STATE_INIT
+        self.phi_meas = self.x_meas = self.phi_dot_hat = self.x_dot_hat = self.u_cmd = 0.0
+        self.crc_errors = self.counter_errors = self.timeouts = self.tick_overruns = 0
+        self.frames_ok = self.frames_rejected = self.nonfinite_faults = 0
+        self._t_valid = -math.inf
+        self._good_run = 0
+        self._t_last_tick: float | None = None
+        self._t_status: float | None = None
+
+    def receive(self, can_id: int, data: bytes, t: float | None = None) -> None:
+        """RX interrupt: check an incoming frame (other IDs are ignored); `t` defaults to the clock."""
+        if can_id != self._enc_id:
+            return
+        status = self._rx.unpack(data)
+        if status == RX_OK:
+            self.phi_meas, self.x_meas = self._rx.phi, self._rx.x
+            self._t_valid = self._clock() if t is None else t
+            self.frames_ok += 1
+            self._good_run += 1
+            return
+        self.frames_rejected += 1
+        self._good_run = 0
+        if status == RX_BAD_CRC:
+            self.crc_errors += 1
+        elif status == RX_COUNTER_REPEAT or status == RX_COUNTER_SKIP:
+            self.counter_errors += 1
+
+    def _arm(self) -> None:
+        y_phi = self.phi_meas if self.observer_init == "measured" else 0.0
+        y_x = self.x_meas if self.observer_init == "measured" else 0.0
+        self._phi_obs.reset(y_phi)
+        self._x_obs.reset(y_x)
+        self.u_cmd = 0.0
+        self.state = STATE_RUN
+
+    def tick(self, t: float | None = None) -> list[tuple[int, bytes]]:
+        """One control period at time t (default the clock); returns the frames to send."""
+        if t is None:
+            t = self._clock()
+        last = self._t_last_tick
+        if last is not None and t - last > 1.5 * self.period_s:
+            self.tick_overruns += 1
+        self._t_last_tick = t
+        stale = t - self._t_valid > self.timeout_s
+        state = self.state
+        if state == STATE_RUN and stale:
+            self.state, state = STATE_SAFE, STATE_SAFE
+            self.timeouts += 1
+            self._good_run = 0
+        elif state == STATE_INIT and self.frames_ok > 0 and not stale:
+            self._arm()
+            state = STATE_RUN
+        elif state == STATE_SAFE and self._good_run >= self.rearm_frames and not stale:
+            self._arm()
+            state = STATE_RUN
+        if state == STATE_RUN:
+            u = self._run()
+            mode = MODE_RUN
+        else:
+            self.u_cmd = u = 0.0
+            mode = MODE_SAFE
+        out = [(self._force_id, self._force_tx.pack(u, mode))]
+        if self._t_status is None or t >= self._t_status:
+            out.append((self._status_id, self._status_tx.pack(state, self.crc_errors, self.counter_errors,
+                                                              self.timeouts, self.tick_overruns)))
+            self._t_status = t + self.status_period_s
+        return out
+
+    def _run(self) -> float:
+        phi, x = self.phi_meas, self.x_meas
+        w = self._phi_obs.update(phi, self.u_cmd)  # u_cmd: the force held over the period just ended
+        v = self._x_obs.update(x)
+        u = self._law(x, v, phi, w)
+        if not (-1e300 < u < 1e300):  # false for NaN and +-inf
+            self.nonfinite_faults += 1
+            self._phi_obs.reset(phi)
+            self._x_obs.reset(x)
+            w = v = u = 0.0
+        elif u > self.u_max:
+            u = self.u_max
+        elif u < -self.u_max:
+            u = -self.u_max
+        self.phi_dot_hat, self.x_dot_hat, self.u_cmd = w, v, u
+        return u
