@@ -1,0 +1,144 @@
+"""Design: LQR against the paper, LMI solution independently checked, T-S model exactness, gains file."""
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from controller import fuzzy
+from controller.design import (DesignConfig, cached_design, check_pdc_solution, design, load_gains, save_gains,
+                               validate_gains)
+from hil.errors import ConfigError, DesignError
+from plant_fmu.reference import PlantParams, derivatives
+
+
+@pytest.fixture(scope="module")
+def doc():
+    return design()
+
+
+def test_lqr_gain_matches_paper_with_g_981(doc):
+    np.testing.assert_allclose(doc["lqr"]["K"], [-7.0711, -8.6224, -62.6499, -19.2600], atol=5e-5)
+
+
+def test_lqr_gain_with_g_98():
+    from controller.design import linearize_plant, lqr_gain
+
+    k = lqr_gain(*linearize_plant(PlantParams(g=9.8)), np.diag([50.0, 1, 50, 1]), 1.0)
+    np.testing.assert_allclose(k, [-7.0711, -8.6248, -62.6143, -19.2590], atol=5e-5)
+
+
+def _rule_matrices(doc):
+    p = PlantParams(**doc["plant"])
+    z_min = [doc["ts"]["bounds"][f"z{i}"][0] for i in range(1, 5)]
+    z_max = [doc["ts"]["bounds"][f"z{i}"][1] for i in range(1, 5)]
+    mats = [fuzzy.ts_matrices(fuzzy.corner(m, z_min, z_max), p) for m in range(16)]
+    return p, z_min, z_max, mats
+
+
+def test_lmi_solution_passes_independent_check(doc):
+    _, _, _, mats = _rule_matrices(doc)
+    s = np.array(doc["ts"]["S"])
+    f = np.array(doc["ts"]["F"])
+    h = [f[m:m + 1] @ s for m in range(16)]
+    check_pdc_solution([a for a, _ in mats], [b for _, b in mats], s, h, 0.0)
+    assert np.linalg.eigvalsh(s).min() > 0
+    # the check is not vacuous: a destabilising gain on one rule is rejected
+    h_bad = list(h)
+    h_bad[5] = -h_bad[5]
+    with pytest.raises(DesignError, match="block"):
+        check_pdc_solution([a for a, _ in mats], [b for _, b in mats], s, h_bad, 0.0)
+
+
+def test_every_rule_closed_loop_is_hurwitz(doc):
+    _, _, _, mats = _rule_matrices(doc)
+    for m, (a, b) in enumerate(mats):
+        f = np.array(doc["ts"]["F"][m]).reshape(1, 2)
+        assert np.linalg.eigvals(a - b @ f).real.max() < 0, m
+    p = PlantParams(**doc["plant"])
+    z_min = [doc["ref11"]["bounds"][f"z{i}"][0] for i in range(1, 5)]
+    z_max = [doc["ref11"]["bounds"][f"z{i}"][1] for i in range(1, 5)]
+    for m in range(16):
+        a, b = fuzzy.ts4_matrices(fuzzy.corner(m, z_min, z_max), p)
+        k = np.array(doc["ref11"]["F"][m]).reshape(1, 4)
+        assert np.linalg.eigvals(a - b @ k).real.max() < 0, m
+
+
+def test_decay_rate_is_certified():
+    doc = design(DesignConfig(decay_rate=1.0))
+    _, _, _, mats = _rule_matrices(doc)
+    for m, (a, b) in enumerate(mats):
+        f = np.array(doc["ts"]["F"][m]).reshape(1, 2)
+        assert np.linalg.eigvals(a - b @ f).real.max() < -1.0 + 1e-6
+
+
+def test_weights_nonnegative_sum_to_one_and_model_exact(doc):
+    p, z_min, z_max, mats = _rule_matrices(doc)
+    phi_max, phi_dot_max = doc["design_inputs"]["phi_max"], doc["design_inputs"]["phi_dot_max"]
+    u = 3.0
+    for phi in np.linspace(-phi_max, phi_max, 21):
+        for phi_dot in np.linspace(-phi_dot_max, phi_dot_max, 11):
+            z = fuzzy.premises(phi, phi_dot, p.m_p, p.m_c, p.l)
+            w = fuzzy.weights(fuzzy.memberships(z, z_min, z_max))
+            assert w.min() >= 0 and abs(w.sum() - 1) < 1e-12
+            a = sum(wm * am for wm, (am, _) in zip(w, mats))
+            b = sum(wm * bm for wm, (_, bm) in zip(w, mats))
+            # the blended T-S model reproduces the nonlinear phi_ddot of the reference plant exactly
+            phi_ddot = (a @ [phi, phi_dot] + b.ravel() * u)[1]
+            assert phi_ddot == pytest.approx(derivatives(0.0, 0.0, phi, phi_dot, u, 0.0, p)[3], abs=1e-10)
+            assert fuzzy.blend16(list(range(16)), *fuzzy.memberships(z, z_min, z_max)) == pytest.approx(
+                float(w @ np.arange(16)))
+
+
+def test_ref11_model_is_exact(doc):
+    p = PlantParams(**doc["plant"])
+    z_min, z_max = fuzzy.premise_bounds(p, 0.7, 3.0)
+    for phi, phi_dot, u in [(0.3, -1.0, 2.0), (-0.6, 2.5, -5.0), (1e-12, 0.5, 1.0)]:
+        z = fuzzy.premises(phi, phi_dot, p.m_p, p.m_c, p.l)
+        w = fuzzy.weights(fuzzy.memberships(z, z_min, z_max))
+        mats = [fuzzy.ts4_matrices(fuzzy.corner(m, z_min, z_max), p) for m in range(16)]
+        xdot = sum(wm * (am @ [0.0, 0.0, phi, phi_dot] + bm.ravel() * u) for wm, (am, bm) in zip(w, mats))
+        np.testing.assert_allclose(xdot, derivatives(0.0, 0.0, phi, phi_dot, u, 0.0, p), atol=1e-10)
+
+
+def test_infeasible_lmis_name_region_and_decay_rate():
+    with pytest.raises(DesignError, match=r"region .*decay rate 1000"):
+        design(DesignConfig(decay_rate=1000.0))
+
+
+@pytest.mark.parametrize("kwargs, field", [({"phi_max": 2.0}, "phi_max"), ({"phi_dot_max": -1.0}, "phi_dot_max"),
+                                           ({"decay_rate": -0.1}, "decay_rate"), ({"solver": "MOSEK"}, "solver"),
+                                           ({"lqr_M": (1.0, 2.0)}, "lqr_M")])
+def test_config_is_validated(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        DesignConfig(**kwargs)
+
+
+def test_gains_file_round_trip_and_validation(doc, tmp_path):
+    path = tmp_path / "gains.json"
+    save_gains(doc, path)
+    assert load_gains(path)["lqr"]["K"] == doc["lqr"]["K"]
+    bad = json.loads(path.read_text())
+    bad["ts"]["F"][3] = [1.0]
+    path.write_text(json.dumps(bad))
+    with pytest.raises(ConfigError, match=r"ts\.F"):
+        load_gains(path)
+    bad["ts"]["F"][3] = doc["ts"]["F"][3]
+    del bad["ref11"]
+    with pytest.raises(ConfigError, match="ref11"):
+        validate_gains(bad)
+    path.write_text("{not json")
+    with pytest.raises(ConfigError, match="gains file"):
+        load_gains(path)
+
+
+def test_cached_design_keyed_by_config(tmp_path, monkeypatch):
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))
+    cfg = DesignConfig(phi_dot_max=3.0)
+    first = cached_design(cfg)
+    files = list(tmp_path.glob("gains-*.json"))
+    assert len(files) == 1 and cfg.digest() in files[0].name
+    assert cached_design(cfg) == first
+    other = cached_design(dataclasses.replace(cfg, phi_max=math.pi / 6))
+    assert other["version"] != first["version"] and len(list(tmp_path.glob("gains-*.json"))) == 2

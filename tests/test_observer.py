@@ -1,0 +1,95 @@
+"""Observers: discrete filters against their continuous-time solution, and accuracy against Table 3."""
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from controller.design import design
+from controller.observers import Eso, Hoicd, eso_input_gain, eso_rhs, hoicd_rhs
+from controller.simulate import simulate_closed_loop
+from hil.errors import ConfigError
+
+
+def test_defaults_have_the_papers_poles():
+    a = np.array([[0, 1, 0], [0, 0, 1], [-1e6, -3e4, -300.0]])
+    np.testing.assert_allclose(np.sort(np.linalg.eigvals(a).real), [-100, -100, -100], rtol=1e-3)
+    from controller.observers import eso_matrices
+
+    np.testing.assert_allclose(np.sort(np.linalg.eigvals(eso_matrices(0.01, (6, 11, 6))[0]).real),
+                               [-300, -200, -100], rtol=1e-9)
+
+
+def _signal(t):
+    return 0.3 * math.sin(2.0 * t) + 0.1 * math.cos(7.0 * t)
+
+
+def _continuous(rhs, t_end, extra=None):
+    sol = solve_ivp(lambda t, s: rhs(s, _signal(t), t), (0, t_end), [0.0, 0.0, 0.0], rtol=1e-10, atol=1e-12,
+                    dense_output=True)
+    return sol.sol
+
+
+@pytest.mark.parametrize("period_s", [1e-3, 5e-3])
+def test_discrete_filters_match_continuous_solution(period_s):
+    t_end = 1.0
+    u = 2.0
+    ref_h = _continuous(lambda s, y, t: hoicd_rhs(s, y), t_end)
+    ref_e = _continuous(lambda s, y, t: eso_rhs(s, y, eso_input_gain(y, 0.2, 1.0, 1.0) * u), t_end)
+    h, e = Hoicd(period_s), Eso(period_s)
+    worst_h = worst_e = 0.0
+    for k in range(int(round(t_end / period_s)) + 1):
+        t = k * period_s
+        wh, we = h.update(_signal(t)), e.update(_signal(t), u)
+        worst_h = max(worst_h, abs(wh - ref_h(t)[1]))
+        worst_e = max(worst_e, abs(we - ref_e(t)[1]))
+    # exact for piecewise-linear input, so the error is second order in the period (measured 1.1e-5 and
+    # 5.9e-5 at 1 ms, 25 times more at 5 ms) against transients of size 10..60 in xh2
+    assert worst_h < 3e-5 * (period_s / 1e-3) ** 2
+    assert worst_e < 1.5e-4 * (period_s / 1e-3) ** 2
+
+
+def test_differentiator_is_exact_after_transient_for_a_ramp():
+    h = Hoicd(1e-3)
+    h.reset(0.0)
+    for k in range(2000):
+        w = h.update(0.5 * k * 1e-3)
+    assert w == pytest.approx(0.5, abs=1e-9)
+
+
+def test_eso_uses_physical_input_gain_sign():
+    # phi_ddot = (... - u cos phi) / (l D): a push along +x accelerates the pendulum backwards
+    assert eso_input_gain(0.0, 0.2, 1.0, 1.0) == pytest.approx(-1.0)
+    assert eso_input_gain(math.pi / 3, 0.2, 1.0, 1.0) == pytest.approx(-0.5 / 1.15)
+
+
+def test_reset_and_validation():
+    h = Hoicd(1e-3)
+    h.reset(0.4)
+    assert h.update(0.4) == 0.0 and h.state == (0.4, 0.0, 0.0)
+    with pytest.raises(ConfigError, match="eps"):
+        Hoicd(1e-3, eps=0.0)
+    with pytest.raises(ConfigError, match="beta"):
+        Eso(1e-3, beta=(6, 11))
+
+
+@pytest.fixture(scope="module")
+def errors():
+    gains = design()
+    out = {}
+    for observer in ("hoicd", "eso"):
+        r = simulate_closed_loop("integrated", observer, gains=gains, duration=10.0)
+        e = r["phi_dot_hat"] - r["phi_dot"]
+        out[observer] = (float(np.sqrt(np.mean(e ** 2))), float(np.abs(e).max()))
+    return out
+
+
+def test_observer_errors_against_table_3(errors):
+    (rms_h, max_h), (rms_e, max_e) = errors["hoicd"], errors["eso"]
+    # Table 3 without disturbance: max 10.89 (differentiator), 47.64 (ESO); the peak comes from starting the
+    # observers at zero while phi(0) = pi/9, so it is reproduced within 25 %
+    assert max_h == pytest.approx(10.89, rel=0.25)
+    assert max_e == pytest.approx(47.64, rel=0.25)
+    # the paper does not state the RMS window; over our 10 s both are below Table 3 (2.16, 6.58), same order
+    assert 0.1 * 2.1564 < rms_h < 2.1564 and 0.1 * 6.5751 < rms_e < 6.5751
+    assert rms_h < rms_e and max_h < max_e
