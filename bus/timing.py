@@ -11,7 +11,6 @@ very end of the CRC also get a stuff bit.
 """
 from __future__ import annotations
 
-import re
 from collections.abc import Iterable
 
 from hil.errors import BusError
@@ -61,7 +60,27 @@ def _check(can_id: int, data: bytes) -> None:
         raise BusError(f"classical CAN data length must be 0..8 bytes, got {len(data)}")
 
 
-_RUN = re.compile(r"0{4,}|1{4,}")  # only runs of four or more can reach five with a carried stuff bit
+def _stuff_table() -> tuple[int, ...]:
+    """Stuffing automaton over whole bytes, MSB first.
+
+    State ``5 * value + count``: the last bit's value and how many equal bits end the stream (1..4).
+    Entry ``[state * 256 + byte]`` is ``stuffs << 4 | new_state``.
+    """
+    table = []
+    for state in range(10):
+        for byte in range(256):
+            value, count = divmod(state, 5)
+            stuffs = 0
+            for i in range(7, -1, -1):
+                bit = (byte >> i) & 1
+                value, count = (value, count + 1) if bit == value else (bit, 1)
+                if count == 5:  # a stuff bit of the other value: it starts the next run
+                    stuffs, value, count = stuffs + 1, 1 - value, 1
+            table.append(stuffs << 4 | (5 * value + count))
+    return tuple(table)
+
+
+_STUFF_TABLE = _stuff_table()
 
 
 def stuff_bit_count(can_id: int, data: bytes) -> int:
@@ -72,15 +91,17 @@ def stuff_bit_count(can_id: int, data: bytes) -> int:
     value = (((can_id << 7) | n) << (8 * n)) | int.from_bytes(data, "big")
     # CRC-15 starts at 0, so five leading zero bits change nothing: they byte-align the stream.
     crc = _crc15_bytes(value.to_bytes(3 + n, "big"))
-    bits = format((value << 15) | crc, f"0{34 + 8 * n}b")
-    stuffs, prev_end, carry = 0, -1, 0
-    for run in _RUN.finditer(bits):
-        start, end = run.span()
-        # A stuff bit inserted right after the previous run has this run's value and counts towards it.
-        length = end - start + (carry if start == prev_end else 0)
-        stuffs += length // 5
-        carry = 1 if length % 5 == 0 else 0
-        prev_end = end
+    # The stuffed region has 34 + 8n bits: its first two, SOF (0) and ID10, cannot complete a run of five, so
+    # they only set the state (value 0 count 2, or value 1 count 1); then 4 + n whole bytes through the table.
+    stream = (value << 15) | crc
+    table = _STUFF_TABLE
+    state = 6 if can_id & 0x400 else 2
+    stuffs = 0
+    rest = stream & ((1 << (32 + 8 * n)) - 1)
+    for b in rest.to_bytes(4 + n, "big"):
+        entry = table[state * 256 + b]
+        stuffs += entry >> 4
+        state = entry & 0xF
     return stuffs
 
 

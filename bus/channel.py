@@ -1,0 +1,373 @@
+"""The CAN channel in simulated time: arbitration, exact frame times, latency, jitter, loss and corruption.
+
+Model
+-----
+* A frame submitted at time ``t`` joins the nodes' transmit queues. Whenever the bus goes idle, the waiting
+  frame with the lowest identifier wins arbitration (ties: first submitted); a frame waits while the bus is
+  busy. A frame occupies the bus for :func:`bus.timing.frame_bits` (stuff bits and the 3-bit inter-frame space
+  included) at the bitrate; receivers have it at the end of its EOF (the IFS excluded).
+* Delivery = end of frame + ``latency_s`` + jitter, jitter uniform in ``[0, jitter_s]`` (``jitter_s`` is a
+  bound, so the mean latency is ``latency_s + jitter_s / 2`` plus the frame time). Receive drivers are FIFO:
+  a frame is never delivered to a node before a frame that ended on the wire earlier.
+* Loss (the frame is on the wire but the receivers lose it, e.g. a driver overrun): independently with
+  ``drop_rate``; and in bursts: outside a burst each frame starts one with ``burst_drop_rate``, and a burst
+  drops that frame and the next ``burst_length - 1`` frames of the bus. Long-run loss fraction:
+  ``b = q L / (1 - q + q L)`` from bursts (``q`` burst_drop_rate, ``L`` burst_length) plus ``(1 - b) drop_rate``.
+* Wire bit error (``bit_error_rate``, per transmission attempt): CAN's CRC-15 catches it, the attempt is
+  aborted at a uniformly drawn bit position k, then an error flag (6), error delimiter (8) and IFS (3) follow:
+  the bus is busy for ``k + 17`` bits, and the frame re-enters arbitration. After 32 failed attempts (the
+  transmit error counter reaching bus-off at 256) the frame is abandoned and counted as dropped.
+* Payload fault (``payload_fault_rate``): one uniformly drawn payload bit is flipped in the delivered copy;
+  the frame passes CAN's CRC (as a fault inside a node would) and only the E2E CRC-8 can catch it.
+
+All random outcomes of a frame are drawn from one ``random.Random(seed)`` when it is submitted, so a run is a
+pure function of the seed and the submitted sequence.
+
+Time contract: frames must be submitted in non-decreasing time, and ``pop_due(t)`` promises that nothing will
+be submitted before ``t``. Transmissions that start at the current time are left open until time moves on, so
+a lower-ID frame submitted at the same instant still wins arbitration.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+import random
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from bus.timing import IFS_BITS, frame_bits
+from hil.errors import BusError, ConfigError
+
+#: Transmission attempts before a frame is abandoned (TEC += 8 per error, bus-off at 256).
+MAX_ATTEMPTS = 32
+#: Bits an aborted attempt adds after the bit in error: error flag 6, error delimiter 8, IFS 3.
+ERROR_FRAME_BITS = 17
+NODES = ("plant", "controller")
+
+
+def _rate(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{name} must be a probability in [0, 1], got {value!r}")
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """Channel model parameters (see the module docstring for the model).
+
+    Parameters
+    ----------
+    bitrate
+        Bus bitrate, bit/s.
+    latency_s
+        Fixed driver and processing delay added to every delivery, s.
+    jitter_s
+        Bound of the uniform extra delay ``[0, jitter_s]``, s.
+    drop_rate
+        Probability a frame is lost, independently of the others.
+    burst_drop_rate
+        Probability that a frame outside a burst starts a burst of ``burst_length`` lost frames.
+    burst_length
+        Frames per loss burst.
+    bit_error_rate
+        Probability a transmission attempt is hit by a wire bit error (error frame and retransmission).
+    payload_fault_rate
+        Probability a delivered frame has one payload bit flipped.
+    seed
+        Seed of the channel's random generator.
+    """
+
+    bitrate: int = 1_000_000
+    latency_s: float = 50e-6
+    jitter_s: float = 0.0
+    drop_rate: float = 0.0
+    burst_drop_rate: float = 0.0
+    burst_length: int = 5
+    bit_error_rate: float = 0.0
+    payload_fault_rate: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.bitrate, bool) or not isinstance(self.bitrate, int) or self.bitrate <= 0:
+            raise ConfigError(f"bitrate must be a positive integer (bit/s), got {self.bitrate!r}")
+        for name in ("latency_s", "jitter_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                    math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+        for name in ("drop_rate", "burst_drop_rate", "bit_error_rate", "payload_fault_rate"):
+            _rate(name, getattr(self, name))
+        if isinstance(self.burst_length, bool) or not isinstance(self.burst_length, int) or self.burst_length < 1:
+            raise ConfigError(f"burst_length must be an integer >= 1, got {self.burst_length!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ConfigError(f"seed must be an integer, got {self.seed!r}")
+
+
+@dataclass(slots=True)
+class Delivery:
+    """A frame handed to a receiving node: ``msg.timestamp`` is the delivery time."""
+
+    msg: can.Message
+    sender: str
+    receiver: str
+    t_submit: float
+    latency: float  # delivery time - submit time, s
+
+
+class _Frame:
+    """A submitted frame with its pre-drawn fate."""
+
+    __slots__ = ("msg", "sender", "t", "key", "bits", "errors", "dropped", "fault_bit", "delay")
+
+    def __init__(self, msg: can.Message, sender: str, t: float, seq: int, bits: int) -> None:
+        self.msg, self.sender, self.t, self.bits = msg, sender, t, bits
+        self.key = (msg.arbitration_id << 40) | seq  # arbitration: lowest ID, then first submitted
+        self.errors: tuple[int, ...] = ()
+        self.dropped = False
+        self.fault_bit = -1
+        self.delay = 0.0
+
+
+class _BusState:
+    """What the planner mutates; cloned to look ahead without committing."""
+
+    __slots__ = ("free_at", "pending", "attempts", "last_delivery")
+
+    def __init__(self, free_at: float, pending: list, attempts: dict, last_delivery: dict) -> None:
+        self.free_at, self.pending, self.attempts, self.last_delivery = free_at, pending, attempts, last_delivery
+
+    def clone(self) -> "_BusState":
+        return _BusState(self.free_at, list(self.pending), dict(self.attempts), dict(self.last_delivery))
+
+    def next_attempt(self) -> tuple[float, _Frame]:
+        """Start time of the next transmission attempt and the frame that wins arbitration for it."""
+        pending = self.pending
+        if len(pending) == 1:
+            f = pending[0]
+            return (self.free_at if self.free_at > f.t else f.t), f
+        t0 = min(f.t for f in pending)
+        start = self.free_at if self.free_at > t0 else t0
+        best = None
+        for f in pending:
+            if f.t <= start and (best is None or f.key < best.key):
+                best = f
+        return start, best
+
+
+class Channel:
+    """Discrete-event model of one CAN bus shared by ``nodes``.
+
+    Parameters
+    ----------
+    config
+        The channel model.
+    log
+        Optional python-can listener (e.g. :class:`bus.canlog.CanLogWriter`) fed the traffic as seen from node
+        ``log.node`` (default ``"controller"``): its own frames as Tx at their end of frame on the wire, frames
+        it receives as Rx at their delivery time, wire errors as error frames.
+    nodes
+        Node names; every frame is delivered to every node but its sender.
+    """
+
+    def __init__(self, config: ChannelConfig | None = None, *, log: Any = None,
+                 nodes: tuple[str, ...] = NODES) -> None:
+        self.config = config = ChannelConfig() if config is None else config
+        self.nodes = tuple(nodes)
+        self.log = log
+        self._log_node = getattr(log, "node", "controller")
+        self._rng = random.Random(config.seed)
+        self._bit_s = 1.0 / config.bitrate
+        self._state = _BusState(0.0, [], {}, {n: -math.inf for n in self.nodes})
+        self._deliveries: list = []  # heap of (time, seq, Delivery)
+        self._log_events: list = []  # heap of (time, seq, Message) not yet written to the log
+        self._now = -math.inf
+        self._seq = 0
+        self._burst_left = 0
+        self._bits_cache: dict[tuple[int, bytes], int] = {}  # payloads repeat while the pendulum is still
+        self._next_time: float | None = None  # next_event_time() until the state changes
+        self.frames_sent = 0
+        self.frames_delivered = 0
+        self.frames_dropped = 0
+        self.frames_corrupted = 0
+        self.retransmissions = 0
+        self.busy_time_s = 0.0
+        self.latencies: list[float] = []
+        self.latency_max_s = 0.0
+
+    # -- submitting ------------------------------------------------------------------------------------------
+    def submit(self, t: float, msg: can.Message, sender: str) -> None:
+        """Queue ``msg`` for transmission by node ``sender`` at simulated time ``t`` (s)."""
+        if sender not in self._state.last_delivery:
+            raise BusError(f"unknown CAN node '{sender}' (nodes: {', '.join(self.nodes)})")
+        if t < self._now:
+            raise BusError(f"frame submitted at t={t!r} s, before the channel time {self._now!r} s")
+        if self._state.pending:
+            self._run(self._state, t, True)
+        self._now = t
+        self._seq += 1
+        key = (msg.arbitration_id, bytes(msg.data))
+        bits = self._bits_cache.get(key)
+        if bits is None:
+            if len(self._bits_cache) >= 4096:
+                self._bits_cache.clear()
+            bits = self._bits_cache[key] = frame_bits(msg.arbitration_id, msg.data)
+        frame = _Frame(msg, sender, t, self._seq, bits)
+        self._next_time = None
+        self._draw_fate(frame)
+        self._state.pending.append(frame)
+        self.frames_sent += 1
+
+    def _draw_fate(self, f: _Frame) -> None:
+        cfg, rnd = self.config, self._rng.random
+        if self._burst_left > 0:
+            self._burst_left -= 1
+            f.dropped = True
+        elif cfg.burst_drop_rate and rnd() < cfg.burst_drop_rate:
+            self._burst_left = cfg.burst_length - 1
+            f.dropped = True
+        if cfg.drop_rate and rnd() < cfg.drop_rate:
+            f.dropped = True
+        f.delay = cfg.latency_s + (rnd() * cfg.jitter_s if cfg.jitter_s else 0.0)
+        if cfg.payload_fault_rate and f.msg.dlc and rnd() < cfg.payload_fault_rate:
+            f.fault_bit = self._rng.randrange(8 * f.msg.dlc)
+        if cfg.bit_error_rate:
+            errors = []
+            wire_bits = f.bits - IFS_BITS
+            while len(errors) < MAX_ATTEMPTS and rnd() < cfg.bit_error_rate:
+                errors.append(self._rng.randint(1, wire_bits))
+            f.errors = tuple(errors)
+
+    # -- the planner -----------------------------------------------------------------------------------------
+    def _run(self, st: _BusState, limit: float, commit: bool) -> float:
+        """Play bus attempts that start before ``limit``; returns the earliest delivery time they produce.
+
+        With ``commit`` the outcomes are recorded; without, ``st`` is a scratch copy and the limit shrinks to
+        the earliest delivery found (nothing starting later can be delivered earlier).
+        """
+        earliest = math.inf
+        bit_s = self._bit_s
+        while st.pending:
+            start, f = st.next_attempt()
+            if start >= limit or (not commit and start >= earliest):
+                break
+            n = st.attempts.get(f, 0)
+            if n < len(f.errors):  # this attempt is destroyed by a wire bit error
+                end = start + (f.errors[n] + ERROR_FRAME_BITS) * bit_s
+                st.attempts[f] = n + 1
+                st.free_at = end
+                if n + 1 >= MAX_ATTEMPTS:
+                    st.pending.remove(f)
+                    del st.attempts[f]
+                if commit:
+                    self._on_error(start, end, f, n + 1 >= MAX_ATTEMPTS)
+                continue
+            st.pending.remove(f)
+            st.attempts.pop(f, None)
+            st.free_at = start + f.bits * bit_s
+            eof = st.free_at - IFS_BITS * bit_s
+            if f.dropped:
+                if commit:
+                    self._on_wire(start, eof, f, None)
+                continue
+            t_del = eof + f.delay
+            for node in self.nodes:
+                if node != f.sender:
+                    t_node = max(t_del, st.last_delivery[node])
+                    st.last_delivery[node] = t_node
+                    earliest = min(earliest, t_node)
+            if commit:
+                self._on_wire(start, eof, f, t_del)
+        return earliest
+
+    def _on_error(self, start: float, end: float, f: _Frame, abandoned: bool) -> None:
+        self.retransmissions += 0 if abandoned else 1
+        self.busy_time_s += end - start
+        if abandoned:
+            self.frames_dropped += 1
+        if self.log is not None:
+            err = can.Message(timestamp=end, arbitration_id=0, is_error_frame=True, dlc=0,
+                              is_rx=f.sender != self._log_node)
+            heapq.heappush(self._log_events, (end, self._next_seq(), err))
+
+    def _on_wire(self, start: float, eof: float, f: _Frame, t_del: float | None) -> None:
+        self.busy_time_s += f.bits * self._bit_s
+        if f.sender == self._log_node and self.log is not None:
+            tx = can.Message(timestamp=eof, arbitration_id=f.msg.arbitration_id, is_extended_id=False,
+                             data=f.msg.data, is_rx=False)
+            heapq.heappush(self._log_events, (eof, self._next_seq(), tx))
+        if t_del is None:
+            self.frames_dropped += 1
+            return
+        data = f.msg.data
+        if f.fault_bit >= 0:
+            data = bytearray(data)
+            data[f.fault_bit >> 3] ^= 1 << (f.fault_bit & 7)
+            self.frames_corrupted += 1
+        last = self._state.last_delivery
+        first = True
+        for node in self.nodes:
+            if node != f.sender:
+                t_node = last[node]  # already FIFO-adjusted by the planner
+                msg = can.Message(timestamp=t_node, arbitration_id=f.msg.arbitration_id, is_extended_id=False,
+                                  data=data, is_rx=True)
+                heapq.heappush(self._deliveries,
+                               (t_node, self._next_seq(), Delivery(msg, f.sender, node, f.t, t_node - f.t), first))
+                first = False
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    # -- time advance ----------------------------------------------------------------------------------------
+    def next_event_time(self) -> float:
+        """Time of the next delivery (``math.inf`` if nothing is queued or in flight)."""
+        if self._next_time is None:
+            best = self._deliveries[0][0] if self._deliveries else math.inf
+            if self._state.pending:
+                best = min(best, self._run(self._state.clone(), best, False))
+            self._next_time = best
+        return self._next_time
+
+    def pop_due(self, t: float) -> list[Delivery]:
+        """Deliveries with delivery time <= ``t``, in delivery order; the channel time moves to ``t``."""
+        if t > self._now:
+            if self._state.pending:
+                self._run(self._state, t, True)
+                self._next_time = None
+            self._now = t
+        heap = self._deliveries
+        out = []
+        if heap and heap[0][0] <= t:
+            self._next_time = None
+            while heap and heap[0][0] <= t:
+                _, _, d, first = heapq.heappop(heap)
+                out.append(d)
+                if first:  # count each frame once, however many receivers it has
+                    self.frames_delivered += 1
+                    self.latencies.append(d.latency)
+                    if d.latency > self.latency_max_s:
+                        self.latency_max_s = d.latency
+        if self.log is not None:
+            self._write_log(t, out)
+        return out
+
+    def _write_log(self, t: float, out: list[Delivery]) -> None:
+        events = self._log_events
+        for d in out:
+            if d.receiver == self._log_node:
+                heapq.heappush(events, (d.msg.timestamp, self._next_seq(), d.msg))
+        while events and events[0][0] <= t:
+            self.log.on_message_received(heapq.heappop(events)[2])
+
+    # -- statistics ------------------------------------------------------------------------------------------
+    def bus_load(self, elapsed_s: float) -> float:
+        """Fraction of ``elapsed_s`` the bus was busy (frames, IFS and error frames)."""
+        if elapsed_s <= 0:
+            raise BusError(f"bus_load needs a positive elapsed time, got {elapsed_s!r}")
+        return self.busy_time_s / elapsed_s
+
+    @property
+    def latency_mean_s(self) -> float:
+        """Mean delivery latency (submit to delivery), s; NaN before the first delivery."""
+        return math.fsum(self.latencies) / len(self.latencies) if self.latencies else math.nan
