@@ -371,3 +371,77 @@ class Channel:
     def latency_mean_s(self) -> float:
         """Mean delivery latency (submit to delivery), s; NaN before the first delivery."""
         return math.fsum(self.latencies) / len(self.latencies) if self.latencies else math.nan
+
+
+class LockstepLink:
+    """The channel model in front of one python-can ``virtual`` bus per node, for lockstep runs.
+
+    Frames are submitted to the :class:`Channel`; ``advance(t)`` puts every frame due by ``t`` on its sender's
+    python-can bus, so it arrives (timestamp = delivery time) on the receiver's bus, where ``recv`` polls it.
+
+    Parameters
+    ----------
+    config
+        The channel model.
+    channel_name
+        Name of the virtual CAN channel; default unique per link, so concurrent rigs never hear each other.
+    log
+        Passed to :class:`Channel`.
+    """
+
+    _count = 0
+
+    def __init__(self, config: ChannelConfig | None = None, *, channel_name: str | None = None,
+                 log: Any = None) -> None:
+        if channel_name is None:
+            LockstepLink._count += 1
+            channel_name = f"cartpole-hil-{id(self):x}-{LockstepLink._count}"
+        self.channel_name = channel_name
+        self.channel = Channel(config, log=log, nodes=NODES)
+        self._buses: dict[str, can.BusABC] = {}
+        try:
+            for node in NODES:
+                self._buses[node] = can.Bus(interface="virtual", channel=channel_name,
+                                            receive_own_messages=False, preserve_timestamps=True)
+        except Exception:
+            self.shutdown()
+            raise
+        self._closed = False
+
+    def bus(self, node: str) -> can.BusABC:
+        """The python-can bus of ``node`` (``"plant"`` or ``"controller"``)."""
+        try:
+            return self._buses[node]
+        except KeyError:
+            raise BusError(f"unknown CAN node '{node}' (nodes: {', '.join(NODES)})") from None
+
+    def send(self, node: str, t: float, msg: can.Message) -> None:
+        """Node ``node`` transmits ``msg`` at simulated time ``t``."""
+        self.channel.submit(t, msg, node)
+
+    def advance(self, t: float) -> list[Delivery]:
+        """Carry every frame due by ``t`` to its receiver's bus; returns those deliveries."""
+        deliveries = self.channel.pop_due(t)
+        for d in deliveries:
+            self._buses[d.sender].send(d.msg)
+        return deliveries
+
+    def next_event_time(self) -> float:
+        """Time of the next delivery (``math.inf`` if none)."""
+        return self.channel.next_event_time()
+
+    def recv(self, node: str) -> can.Message | None:
+        """The next frame waiting on ``node``'s bus, or ``None``."""
+        return self.bus(node).recv(0)
+
+    def shutdown(self) -> None:
+        """Shut the python-can buses down; safe to call twice."""
+        for bus in self._buses.values():
+            bus.shutdown()
+        self._closed = True
+
+    def __enter__(self) -> "LockstepLink":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
