@@ -1,0 +1,167 @@
+"""Reproduce the paper end to end: every experiment under three conditions, then tables, claims, report.
+
+``reproduce(out_dir)`` runs the cases of :data:`hil.paper_runs.EXPERIMENTS` under each of
+:data:`hil.paper_runs.CONDITIONS`, the stability sweeps on the realistic rig and a few reference runs that
+explain the differences from the published numbers, in a process pool; then it writes ``report.md``,
+``paper.json``, the figures and one rerun recording per experiment.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from hil import paper_runs as runs
+from hil.paper_tables import TABLE2_COLUMNS, TABLE3_ROWS, case_metrics, table2, table3
+
+LAWS = tuple(TABLE2_COLUMNS.values())
+FULL = {"duration_s": 10.0,
+        "bus.latency_s": tuple([50e-6] + [k * 1e-3 for k in range(1, 201)]),
+        "sensor.encoder_cpr": tuple(2 ** k for k in range(12, 1, -1))}
+QUICK = {"duration_s": 6.0,
+         "bus.latency_s": tuple([50e-6] + [k * 20e-3 for k in range(1, 6)]),
+         "sensor.encoder_cpr": (4096, 256, 16, 4)}
+# Conditions 1 and 2 must agree this closely (see the report's section on agreement for the reasoning).
+AGREEMENT_TOL = {"phi_rad": 5e-3, "x_m": 5e-3, "cell_rel": 0.05}
+
+
+def _paper_g98(case: runs.Case, duration_s: float) -> tuple[str, dict]:
+    """The text's g = 9.8 (plant and design) for the LQR case of Table 2, under condition 1."""
+    from plant_fmu.reference import PlantParams
+
+    return "g_9_8", case_metrics(runs.run_case("paper", case, duration_s, params=PlantParams(g=9.8)))
+
+
+def _paper_measured_init(case: runs.Case, duration_s: float) -> tuple[str, dict]:
+    """An observer started at the first measurement instead of zero, under condition 1."""
+    return f"measured_init_{case.name}", case_metrics(
+        runs.run_case("paper", case, duration_s, observer_init="measured"))
+
+
+def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
+    """(kind, function, args) of every run, heaviest first so that two workers finish together."""
+    d = settings["duration_s"]
+    tasks: list[tuple[str, Callable, tuple]] = []
+    for cond in ("ideal_rig", "paper", "realistic_rig"):
+        for cases in runs.EXPERIMENTS.values():
+            tasks += [("case", runs.run_and_measure, (cond, case, d)) for case in cases]
+    for law in LAWS:
+        for key in ("bus.latency_s", "sensor.encoder_cpr"):
+            tasks.append(("sweep", runs.stability_limit, (law, key, settings[key], d)))
+    lqr = runs.EXPERIMENTS["controllers"][0]
+    tasks.append(("extra", _paper_g98, (lqr, d)))
+    tasks += [("extra", _paper_measured_init, (case, d)) for case in runs.EXPERIMENTS["observers"]]
+    return tasks
+
+
+def _execute(tasks: list[tuple[str, Callable, tuple]], workers: int, progress: bool) -> list[tuple[str, Any]]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(tasks), desc="paper", unit="run", disable=not progress, dynamic_ncols=True)
+    out: list[tuple[str, Any]] = []
+    try:
+        if workers <= 1:
+            for kind, fn, args in tasks:
+                out.append((kind, fn(*args)))
+                bar.update()
+            return out
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures: dict[Future, str] = {pool.submit(fn, *args): kind for kind, fn, args in tasks}
+            for fut in as_completed(futures):
+                out.append((futures[fut], fut.result()))
+                bar.update()
+        return out
+    finally:
+        bar.close()
+
+
+def _agreement(metrics: dict, traces: dict, tables: dict) -> dict[str, Any]:
+    """Condition 1 against condition 2: trajectories on the reference grid and every comparable table cell."""
+    agr: dict[str, Any] = {"runs": {}, "tolerances": AGREEMENT_TOL}
+    ok = True
+    for exp, cases in traces["paper"].items():
+        for case, ref in cases.items():
+            rig = traces["ideal_rig"][exp][case]
+            dphi = float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig["phi"]) - ref["phi"])))
+            dx = float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig["x"]) - ref["x"])))
+            worst, worst_name = 0.0, "none"
+            for key, a in metrics["paper"][exp][case].items():
+                b = metrics["ideal_rig"][exp][case].get(key)
+                if key in ("min_error", "final_abs_phi_rad", "stabilized") or a is None or b is None or a == 0:
+                    continue
+                rel = abs(float(b) - float(a)) / abs(float(a))
+                if rel > worst:
+                    worst, worst_name = rel, key
+            within = dphi <= AGREEMENT_TOL["phi_rad"] and dx <= AGREEMENT_TOL["x_m"] and \
+                worst <= AGREEMENT_TOL["cell_rel"]
+            ok &= within
+            agr["runs"][f"{exp}/{case}"] = {"max_abs_phi_rad": dphi, "max_abs_x_m": dx, "max_rel_cell": worst,
+                                             "worst_cell": worst_name, "within": within}
+    agr["agree"] = bool(ok)
+    return agr
+
+
+def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress: bool = True) -> dict[str, Any]:
+    """Run everything, write report.md, paper.json, figures and recordings into ``out_dir``; return the results.
+
+    Parameters
+    ----------
+    out_dir : folder to write into (created).
+    quick : shorter runs and coarser sweeps (for tests): same structure, rougher numbers.
+    workers : processes of the pool (1 runs everything in this process).
+    progress : show a progress bar on stderr.
+    """
+    from controller.design import cached_design
+    from hil import paper_explain
+    from hil.paper_claims import evaluate
+    from hil.paper_figures import paper_figures
+    from hil.paper_record import write_recording
+    from hil.paper_report import paper_json, render_report
+    from hil.paper_tables import RESPONSE_BAND, RESPONSE_DWELL_S
+    from plant_fmu.build import build_fmu
+
+    wall0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    settings: dict[str, Any] = dict(QUICK if quick else FULL)
+    build_fmu()  # build and cache once here, so that the workers do not race to do it
+    cached_design()
+
+    metrics: dict[str, Any] = {c: {e: {} for e in runs.EXPERIMENTS} for c in runs.CONDITIONS}
+    traces: dict[str, Any] = {c: {e: {} for e in runs.EXPERIMENTS} for c in runs.CONDITIONS}
+    sweeps: dict[str, dict[str, Any]] = {law: {} for law in LAWS}
+    extra_metrics: dict[str, Any] = {}
+    for kind, res in _execute(_tasks(settings), workers, progress):
+        if kind == "case":
+            cond, case, m, tr = res
+            metrics[cond][case.experiment][case.name] = m
+            traces[cond][case.experiment][case.name] = tr
+        elif kind == "sweep":
+            sweeps[res["law"]][res["key"]] = res
+        else:
+            extra_metrics[res[0]] = res[1]
+
+    tables = {"table2": {c: table2(metrics[c]["controllers"]) for c in runs.CONDITIONS},
+              "table3": {c: table3(metrics[c]) for c in runs.CONDITIONS}}
+    results: dict[str, Any] = {
+        "metrics": metrics, "tables": tables, "claims": evaluate(metrics), "sweeps": sweeps,
+        "agreement": _agreement(metrics, traces, tables),
+    }
+    results["extras"] = paper_explain.explain(metrics, extra_metrics, cached_design())
+    results["realistic_text"] = paper_explain.realistic_changes(results)
+    for exp in runs.EXPERIMENTS:
+        write_recording(out_dir / f"{exp}.rrd", exp, {c: traces[c][exp] for c in runs.CONDITIONS})
+    paper_figures(traces, out_dir, settings["duration_s"])
+    settings.update(quick=quick, workers=workers, phi0=runs.PHI0, seed=runs.SEED, noise_power=runs.NOISE_POWER,
+                    noise_sample_s=runs.NOISE_SAMPLE_S, reference_dt=runs.REFERENCE_DT,
+                    ideal_overrides=runs.RIG_OVERRIDES["ideal_rig"], response_band=RESPONSE_BAND,
+                    response_dwell_s=RESPONSE_DWELL_S, wall_time_s=time.perf_counter() - wall0)
+    results["settings"] = settings
+    (out_dir / "paper.json").write_text(json.dumps(paper_json(results), indent=1, allow_nan=False))
+    (out_dir / "report.md").write_text(render_report(results))
+    return results

@@ -1,0 +1,179 @@
+"""report.md and paper.json from the results of :func:`hil.paper.reproduce`.
+
+Every number and verdict in the report comes from ``results``; the prose only explains how to read them.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from hil.paper_runs import CONDITIONS, to_jsonable
+from hil.paper_tables import (PAPER_TABLE2, PAPER_TABLE3, TABLE2_COLUMNS, TABLE2_GROUPS, TABLE2_ROWS,
+                              TABLE3_COLUMNS, TABLE3_ROWS)
+
+COND_TITLES = {"paper": "1 paper", "ideal_rig": "2 ideal rig", "realistic_rig": "3 realistic rig"}
+
+
+def paper_json(results: Mapping[str, Any]) -> dict[str, Any]:
+    """The paper.json document: tables 2 and 3 under the paper's row and column names, per condition."""
+    return to_jsonable({
+        "table2": {"rows": list(TABLE2_ROWS), "groups": list(TABLE2_GROUPS), "columns": list(TABLE2_COLUMNS),
+                   "paper": PAPER_TABLE2, "conditions": results["tables"]["table2"]},
+        "table3": {"rows": list(TABLE3_ROWS), "columns": list(TABLE3_COLUMNS), "paper": PAPER_TABLE3,
+                   "conditions": results["tables"]["table3"]},
+        "claims": results["claims"],
+        "agreement_paper_vs_ideal_rig": results["agreement"],
+        "stability_limits": results["sweeps"],
+        "explanations": results["extras"],
+        "metrics": results["metrics"],
+        "settings": results["settings"],
+    })
+
+
+def _num(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return str(v)
+    v = float(v)
+    if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e5):
+        return f"{v:.3e}"
+    return f"{v:.{digits}g}"
+
+
+def _pct(v: Any) -> str:
+    return "n/a" if v is None else f"{100 * float(v):+.1f}%"
+
+
+def _cells_table(header: str, cells: list[tuple[str, dict[str, dict]]]) -> list[str]:
+    """Rows of (label, {condition: cell}) as a markdown table: paper, then ours and difference per condition."""
+    cols = " | ".join(f"{COND_TITLES[c]} | diff" for c in CONDITIONS)
+    lines = [f"| {header} | paper | {cols} |", "|---" * (2 + 2 * len(CONDITIONS)) + "|"]
+    for label, by_cond in cells:
+        paper = next(iter(by_cond.values()))["paper"]
+        parts = " | ".join(f"{_num(by_cond[c]['ours'])} | {_pct(by_cond[c]['rel_diff'])}" for c in CONDITIONS)
+        lines.append(f"| {label} | {_num(paper)} | {parts} |")
+    return lines
+
+
+def _table2_lines(t2: Mapping[str, Any]) -> list[str]:
+    cells = [(f"{row}, {group}, {col}", {c: t2[c][row][group][col] for c in CONDITIONS})
+             for row in TABLE2_ROWS for group in TABLE2_GROUPS for col in TABLE2_COLUMNS]
+    return _cells_table("Table 2 cell", cells)
+
+
+def _table3_lines(t3: Mapping[str, Any]) -> list[str]:
+    cells = [(f"{row}, {col}", {c: t3[c][row][col] for c in CONDITIONS}) for row in TABLE3_ROWS
+             for col in TABLE3_COLUMNS]
+    return _cells_table("Table 3 cell", cells)
+
+
+def _claims_lines(claims: list[dict[str, Any]]) -> list[str]:
+    head = " | ".join(COND_TITLES[c] for c in CONDITIONS)
+    lines = [f"| claim of the paper | {head} |", "|---" * (1 + len(CONDITIONS)) + "|"]
+    for cl in claims:
+        lines.append(f"| {cl['claim']} | " + " | ".join(f"**{cl['verdicts'][c]}**" for c in CONDITIONS) + " |")
+    lines += ["", "Evidence (the numbers each verdict compared):", ""]
+    for cl in claims:
+        lines.append(f"- `{cl['id']}`")
+        lines += [f"  - {COND_TITLES[c]}: {cl['evidence'][c]}" for c in CONDITIONS]
+    return lines
+
+
+def _sweep_lines(sweeps: Mapping[str, Any]) -> list[str]:
+    lines = ["| controller | largest bus latency that still stabilises | first failing | coarsest encoder "
+             "(counts/rev) that still stabilises | first failing |", "|---|---|---|---|---|"]
+    for law, s in sweeps.items():
+        lat, enc = s["bus.latency_s"], s["sensor.encoder_cpr"]
+        ms = (lambda v: "n/a" if v is None else f"{1e3 * v:g} ms")
+        lines.append(f"| {law} | {ms(lat['limit'])} | {ms(lat['first_unstable'])} | {_num(enc['limit'])} | "
+                     f"{_num(enc['first_unstable'])} |")
+    return lines
+
+
+def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
+    lines = ["| run | max abs diff phi (rad) | max abs diff x (m) | largest relative cell difference |",
+             "|---|---|---|---|"]
+    for name, a in agr["runs"].items():
+        lines.append(f"| {name} | {_num(a['max_abs_phi_rad'])} | {_num(a['max_abs_x_m'])} | "
+                     f"{_pct(a['max_rel_cell'])} ({a['worst_cell']}) |")
+    tol = agr["tolerances"]
+    lines += ["", f"Tolerances: trajectories within {tol['phi_rad']:g} rad and {tol['x_m']:g} m, table cells "
+                  f"within {100 * tol['cell_rel']:g}% (minimum-error rows excluded, see below): "
+                  f"**{'agree' if agr['agree'] else 'DISAGREE'}**."]
+    return lines
+
+
+def render_report(results: Mapping[str, Any]) -> str:
+    """The whole report.md."""
+    s, ex = results["settings"], results["extras"]
+    lines = [
+        "# Reproduction of \"An Integrated Controller For Stabilizing An Inverted Pendulum\"",
+        "",
+        f"Generated by `cartpole-hil paper{' --quick' if s['quick'] else ''}` in {s['wall_time_s']:.0f} s "
+        f"({s['workers']} worker processes). Runs of {s['duration_s']:g} s from phi0 = pi/9; "
+        "settling time = first time after which the signal stays within 2% of its largest absolute deviation "
+        "from zero (ARCHITECTURE.md).",
+        "",
+        "Conditions:",
+        "",
+        "1. **paper**: continuous-time plant and controller with exact states, observers integrated with the "
+        f"plant (`controller.simulate`, RK45, rtol 1e-9), sampled every {s['reference_dt'] * 1e3:g} ms.",
+        "2. **ideal rig**: the full HIL rig (FMU, I/O board, CAN codec and channel, firmware) with "
+        + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_overrides"].items()) + ".",
+        "3. **realistic rig**: the default scenario (4096 counts/rev, 0.1 mm cart encoder, 1 Mbit/s, 50 us "
+        "latency, 10 us jitter, 1 kHz sensor and firmware, 100 N force limit, 0.01 N DAC).",
+        "",
+        "In Table 2 runs the firmware has no observer: condition 1 uses the exact phi_dot, the rigs a backward "
+        "difference of the measured angle (the firmware's `none`). Disturbance (Table 3, column 2): "
+        f"band-limited white noise of noise power {s['noise_power']} N^2 s added to the cart force (input d of "
+        f"the FMU), held for {s['noise_sample_s'] * 1e3:g} ms (Simulink convention: variance = power / sample "
+        f"time, so a standard deviation of {(s['noise_power'] / s['noise_sample_s']) ** 0.5:.3g} N), seed "
+        f"{s['seed']}; every condition sees the same samples (`hil.disturbance.white_noise_samples`). The "
+        "paper states neither where the noise enters nor its sample time: both are our choice.",
+        "",
+        "## Table 2: controllers (Fig. 2)",
+        "",
+        *_table2_lines(results["tables"]["table2"]),
+        "",
+        "## Table 3: observers (Fig. 3-7)",
+        "",
+        "RMS, maximum and minimum of |phi_dot_hat - phi_dot| over the run (minimum over t > 0: at t = 0 both are "
+        "zero). The response time is ours: the first time after the error's peak from which the error stays "
+        f"within {100 * s['response_band']:g}% of the peak |phi_dot| for {s['response_dwell_s']:g} s; the "
+        "paper gives 0.4 s and 0.08 s in its text.",
+        "",
+        *_table3_lines(results["tables"]["table3"]),
+        "",
+        "## Condition 1 against condition 2: does the rig add error?",
+        "",
+        *_agreement_lines(results["agreement"]),
+        "",
+        "## The paper's claims",
+        "",
+        *_claims_lines(results["claims"]),
+        "",
+        "## Why our numbers differ from the paper's",
+        "",
+        *ex["text"],
+        "",
+        "## What the realistic rig changes",
+        "",
+        *results["realistic_text"],
+        "",
+        "Stability limits on the realistic rig (everything else at its default; exact-state firmware with backward "
+        "differences; stabilised = over the last 2 s |phi| < 0.05 rad and |x| < 1 m). Latency is added to "
+        "every frame in each direction, so the loop delay grows by twice the value; bisection over a grid, "
+        "assuming a single transition from stable to unstable:",
+        "",
+        *_sweep_lines(results["sweeps"]),
+        "",
+        "## Files",
+        "",
+        "- `paper.json`: the tables under the paper's row and column names for each condition, the claims with "
+        "their verdicts, the stability limits and every run's metrics.",
+        "- `fig2_<condition>.png` ... `fig7_<condition>.png`, `fig5.png`: the paper's figures.",
+        "- `controllers.rrd`, `observers.rrd`, `observers_disturbed.rrd`: one rerun recording per experiment, "
+        "entities `/<condition>/<case>/<signal>` (`cartpole-hil view FILE` or `rerun FILE`).",
+        "",
+    ]
+    return "\n".join(lines)

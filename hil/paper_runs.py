@@ -1,0 +1,165 @@
+"""The runs behind the paper reproduction: three conditions, the experiments' cases, and stability sweeps.
+
+Conditions:
+
+- ``paper``: ``controller.simulate.simulate_closed_loop``, the continuous-time plant and controller with exact
+  states (observers integrated with the plant), as the paper's Simulink model.
+- ``ideal_rig``: the HIL rig with quantisation and delays made negligible (2^20 counts per revolution, 10 um cart
+  encoder, 100 Mbit/s, no latency or jitter, sensor and firmware at 10 kHz, no DAC step, no force limit in
+  reach): it must agree with ``paper``, which shows the rig itself adds no error.
+- ``realistic_rig``: the default scenario (4096 counts per revolution, 0.1 mm, 1 Mbit/s with 50 us latency and
+  10 us jitter, 1 kHz firmware, 100 N force limit).
+
+Every function here is a plain module-level function of picklable arguments, so a process pool can run them.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+CONDITIONS = ("paper", "ideal_rig", "realistic_rig")
+RIG_OVERRIDES: dict[str, dict[str, Any]] = {
+    "ideal_rig": {
+        "sensor.encoder_cpr": 2 ** 20, "sensor.cart_lsb_m": 1e-5, "sensor.period_s": 1e-4,
+        "controller.period_s": 1e-4, "bus.bitrate": 100_000_000, "bus.latency_s": 0.0, "bus.jitter_s": 0.0,
+        "actuator.dac_lsb_n": 0.0, "actuator.u_max": 300.0,
+    },
+    "realistic_rig": {},
+}
+PHI0 = math.pi / 9
+NOISE_POWER = 0.01  # the paper's "noise power of 0.01", on the cart force input d (N^2 s)
+NOISE_SAMPLE_S = 0.01  # our choice (the paper gives none): 10 ms hold, so the force has a std of 1 N
+SEED = 0
+REFERENCE_DT = 1e-4  # the reference's output grid: the same as the ideal rig's controller ticks
+TRACE_KEYS = ("t", "x", "x_dot", "phi", "phi_dot", "phi_dot_hat", "u")
+
+
+@dataclass(frozen=True)
+class Case:
+    """One run of an experiment: a control law, an observer and whether the disturbance is on."""
+
+    experiment: str
+    name: str
+    law: str
+    observer: str
+    disturbed: bool = False
+
+
+EXPERIMENTS: dict[str, tuple[Case, ...]] = {
+    "controllers": tuple(Case("controllers", law, law, "none") for law in ("lqr", "ref11", "integrated")),
+    "observers": tuple(Case("observers", obs, "integrated", obs) for obs in ("hoicd", "eso")),
+    "observers_disturbed": tuple(Case("observers_disturbed", obs, "integrated", obs, True)
+                                 for obs in ("hoicd", "eso")),
+}
+
+
+def disturbance_signal(duration_s: float):
+    """The disturbance d(t) shared by every condition: the rig's own generator, seed and hold time."""
+    from hil.disturbance import HeldSignal, white_noise_samples
+
+    return HeldSignal(white_noise_samples(NOISE_POWER, NOISE_SAMPLE_S, duration_s, SEED), NOISE_SAMPLE_S)
+
+
+def scenario_overrides(condition: str, case: Case, duration_s: float, **extra: Any) -> dict[str, Any]:
+    """The scenario keys of a rig condition for one case (``extra`` wins, e.g. a swept latency)."""
+    over: dict[str, Any] = {
+        "run.duration_s": duration_s, "run.seed": SEED, "run.progress": False, "plant.phi0": PHI0,
+        "controller.law": case.law, "controller.observer": case.observer, "controller.observer_init": "zero",
+        "disturbance.kind": "white" if case.disturbed else "none",
+        "disturbance.power": NOISE_POWER, "disturbance.sample_s": NOISE_SAMPLE_S,
+    }
+    over.update(RIG_OVERRIDES[condition])
+    over.update(extra)
+    return over
+
+
+def run_case(condition: str, case: Case, duration_s: float, **extra: Any) -> dict[str, np.ndarray]:
+    """Run one case under one condition and return its trace (``TRACE_KEYS``, one row per sample or tick).
+
+    ``extra`` are scenario overrides for the rig conditions, or ``observer_init`` / ``params`` for ``paper``.
+    """
+    if condition == "paper":
+        return _run_reference(case, duration_s, **extra)
+    from hil.master import run_scenario
+    from hil.scenario import load_scenario
+
+    result = run_scenario(load_scenario(None, scenario_overrides(condition, case, duration_s, **extra)),
+                          None, record=False)
+    tr = result.trace
+    trace = {k: np.asarray(tr[k], float) for k in TRACE_KEYS if k != "u"}
+    trace["u"] = np.asarray(tr["u_applied"], float)
+    return trace
+
+
+def _run_reference(case: Case, duration_s: float, observer_init: str = "zero",
+                   params: Any = None) -> dict[str, np.ndarray]:
+    from controller.simulate import simulate_closed_loop
+
+    out = simulate_closed_loop(
+        case.law, case.observer, phi0=PHI0, x0=0.0, duration=duration_s, params=params,
+        d_fn=disturbance_signal(duration_s) if case.disturbed else None, observer_init=observer_init,
+        sample_dt=REFERENCE_DT)
+    return {k: np.asarray(out[k], float) for k in TRACE_KEYS}
+
+
+def run_and_measure(condition: str, case: Case, duration_s: float) -> tuple[str, Case, dict, dict]:
+    """Pool task: run a case and return ``(condition, case, metrics, trace)``."""
+    from hil.paper_tables import case_metrics
+
+    trace = run_case(condition, case, duration_s)
+    return condition, case, case_metrics(trace), trace
+
+
+def stabilises(law: str, duration_s: float, **overrides: Any) -> bool:
+    """Whether ``law`` (exact-state firmware, no observer) stabilises from pi/9 on the realistic rig."""
+    from hil.paper_tables import is_stabilized
+
+    case = Case("sweep", law, law, "none")
+    return is_stabilized(run_case("realistic_rig", case, duration_s, **overrides))
+
+
+def stability_limit(law: str, key: str, candidates: tuple[float, ...] | list[float],
+                    duration_s: float) -> dict[str, Any]:
+    """Pool task: bisection for the last of ``candidates`` (ordered from benign to harsh) that still stabilises.
+
+    Assumes one transition from stable to unstable along the list (checked at both ends). Returns
+    ``{"law", "key", "limit", "first_unstable", "runs": [[value, stable], ...]}``; ``limit`` is None when even
+    the first candidate fails and ``first_unstable`` None when even the last succeeds.
+    """
+    runs: list[list[Any]] = []
+
+    def ok(i: int) -> bool:
+        stable = stabilises(law, duration_s, **{key: candidates[i]})
+        runs.append([candidates[i], stable])
+        return stable
+
+    lo, hi = 0, len(candidates) - 1
+    if not ok(lo):
+        return {"law": law, "key": key, "limit": None, "first_unstable": candidates[lo], "runs": runs}
+    if ok(hi):
+        return {"law": law, "key": key, "limit": candidates[hi], "first_unstable": None, "runs": runs}
+    while hi - lo > 1:  # invariant: candidates[lo] stable, candidates[hi] unstable
+        mid = (lo + hi) // 2
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+    return {"law": law, "key": key, "limit": candidates[lo], "first_unstable": candidates[hi], "runs": runs}
+
+
+def to_jsonable(value: Any) -> Any:
+    """numpy scalars and arrays to plain Python, recursively (for paper.json)."""
+    if isinstance(value, Mapping):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
