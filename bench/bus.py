@@ -1,0 +1,125 @@
+"""`cartpole-hil bench bus`: codec per frame pair, channel overhead per frame, python-can virtual bus cost.
+
+All figures come from one run; ratios compare against cantools' own encode/decode measured alongside.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--frames", type=int, default=20_000, help="frames (or frame pairs) per measurement")
+
+
+def _per_call_us(fn: Callable[[int], None], n: int, repeat: int = 3) -> float:
+    """Best of ``repeat`` runs of ``fn(n)``, in microseconds per iteration."""
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn(n)
+        best = min(best, time.perf_counter() - t0)
+    return best / n * 1e6
+
+
+def _codec(n: int) -> tuple[float, float]:
+    from bus.codec import EncoderRx, EncoderTx, ForceRx, ForceTx, FrameLayout
+    from bus.dbc import load_database
+
+    layout = FrameLayout.load()
+    etx, erx, ftx, frx = EncoderTx(layout), EncoderRx(layout), ForceTx(layout), ForceRx(layout)
+
+    def ours(k: int) -> None:
+        for i in range(k):
+            erx.unpack(etx.pack(0.001 * (i & 1023), 1e-4 * i))
+            frx.unpack(ftx.pack(0.01 * (i & 4095), 0))
+
+    db = load_database()
+    enc, frc = db.get_message_by_name("EncoderAngle"), db.get_message_by_name("ForceCommand")
+
+    def reference(k: int) -> None:  # cantools alone, without counter or CRC computation
+        for i in range(k):
+            enc.decode(enc.encode({"Crc": 0, "AliveCounter": i & 15, "EndStop": 0,
+                                   "PhiAngle": 0.001 * (i & 1023), "CartPosition": 1e-4 * (i & 4095)},
+                                  strict=False))
+            frc.decode(frc.encode({"Crc": 0, "AliveCounter": i & 15, "Mode": 0, "Force": 0.01 * (i & 4095)},
+                                  strict=False))
+
+    return _per_call_us(ours, n), _per_call_us(reference, max(n // 4, 1000))
+
+
+def _channel(n: int) -> tuple[float, float, float]:
+    import can
+
+    from bus.channel import Channel, ChannelConfig
+    from bus.codec import EncoderTx, ForceTx, FrameLayout
+    from bus.timing import frame_bits
+
+    layout = FrameLayout.load()
+    etx, ftx = EncoderTx(layout), ForceTx(layout)
+    enc = [can.Message(arbitration_id=layout.encoder_id, data=etx.pack(0.001 * (i % 50), 0.0),
+                       is_extended_id=False) for i in range(n)]
+    frc = [can.Message(arbitration_id=layout.force_id, data=ftx.pack(0.01 * (i % 50), 0), is_extended_id=False)
+           for i in range(n)]
+
+    def run(cfg: ChannelConfig) -> Callable[[int], None]:
+        def loop(k: int) -> None:
+            ch = Channel(cfg)
+            for i in range(k // 2):
+                t = i * 1e-3
+                ch.pop_due(t)
+                ch.submit(t, enc[i], "plant")
+                t_rx = ch.next_event_time()
+                if t_rx < t + 1e-3:
+                    ch.pop_due(t_rx)
+                    ch.submit(t_rx, frc[i], "controller")
+                ch.next_event_time()
+        return loop
+
+    data = enc[0].data
+    bits_us = _per_call_us(lambda k: [frame_bits(0x100, data) for _ in range(k)], n)
+    clean = _per_call_us(run(ChannelConfig()), n)
+    faulty = _per_call_us(run(ChannelConfig(jitter_s=20e-6, drop_rate=0.01, burst_drop_rate=0.001,
+                                            bit_error_rate=0.01, payload_fault_rate=0.01)), n)
+    return clean, faulty, bits_us
+
+
+def _virtual_bus(n: int) -> tuple[float, float]:
+    import can
+
+    from bus.channel import LockstepLink
+
+    msg = can.Message(arbitration_id=0x100, data=bytes(7), is_extended_id=False)
+    with LockstepLink() as link:
+        tx, rx = link.bus("plant"), link.bus("controller")
+
+        def hop(k: int) -> None:
+            for _ in range(k):
+                tx.send(msg)
+                rx.recv(0)
+
+        def empty(k: int) -> None:
+            for _ in range(k):
+                rx.recv(0)
+
+        return _per_call_us(hop, n), _per_call_us(empty, n)
+
+
+def run(args: argparse.Namespace) -> int:
+    n = max(int(args.frames), 1000)
+    ours, cantools_pair = _codec(n)
+    print(f"codec, EncoderAngle + ForceCommand packed and unpacked: {ours:7.2f} us per pair "
+          f"(budget 8 us; cantools encode+decode without counter/CRC {cantools_pair:.2f} us, "
+          f"ratio {cantools_pair / ours:.2f}x)")
+    clean, faulty, bits_us = _channel(n)
+    print(f"channel, per frame (submit, next_event_time, pop_due): {clean:7.2f} us clean, {faulty:.2f} us with "
+          f"jitter/loss/faults (frame_bits alone {bits_us:.2f} us)")
+    hop, empty = _virtual_bus(n)
+    print(f"python-can virtual bus, send + recv(0) of one frame: {hop:7.2f} us; empty recv(0) {empty:.2f} us "
+          f"(hop / channel model {hop / clean:.2f}x)")
+    per_ms = 2 * (ours / 2 + clean + hop)
+    print(f"bus share of one 1 ms control period (2 frames): {per_ms:.1f} us "
+          f"= {per_ms / 1000 * 100:.1f}% of real time; at 25x real time the period has {1000 / 25:.0f} us")
+    return 0
