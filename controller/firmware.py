@@ -120,7 +120,7 @@ class Firmware:
         if last is not None and t - last > 1.5 * self.period_s:
             self.tick_overruns += 1
         self._t_last_tick = t
-        stale = t - self._t_valid > self.timeout_s
+        stale = t - self._t_valid > self.timeout_s + 1e-9  # tolerance: times are sums of float periods
         state = self.state
         if state == STATE_RUN and stale:
             self.state, state = STATE_SAFE, STATE_SAFE
