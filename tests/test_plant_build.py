@@ -1,0 +1,101 @@
+"""The FMU archive, its model description and the builder (cache, compiler errors, CLI)."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from hil.errors import FmuError
+from plant_fmu import build
+
+VARIABLES = {"m_p": "kg", "m_c": "kg", "l": "m", "g": "m/s2", "b_cart": "N.s/m", "b_pivot": "N.m.s/rad",
+             "x0": "m", "x_dot0": "m/s", "phi0": "rad", "phi_dot0": "rad/s", "u": "N", "d": "N", "x": "m",
+             "x_dot": "m/s", "phi": "rad", "phi_dot": "rad/s", "track_limit": "m", "max_step": "s"}
+
+
+def test_validate_fmu_reports_no_problem(fmu_path: Path) -> None:
+    from fmpy.validation import validate_fmu
+
+    assert validate_fmu(str(fmu_path)) == []
+
+
+def test_model_description_declares_both_interfaces_and_documents_variables(fmu_path: Path) -> None:
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu_path))
+    assert md.fmiVersion == "2.0"
+    assert md.coSimulation.modelIdentifier == md.modelExchange.modelIdentifier == "CartPole"
+    assert md.coSimulation.canGetAndSetFMUstate and md.modelExchange.canGetAndSetFMUstate
+    assert md.coSimulation.canHandleVariableCommunicationStepSize
+    by_name = {v.name: v for v in md.modelVariables}
+    for name, unit in VARIABLES.items():
+        assert by_name[name].unit == unit, name
+        assert by_name[name].description, name
+    assert {v.name for v in md.modelVariables if v.causality == "input"} == {"u", "d"}
+    assert [by_name[n].causality for n in ("x", "x_dot", "phi", "phi_dot", "at_stop")] == ["output"] * 5
+    assert [float(by_name[n].start) for n in ("m_p", "m_c", "l", "g", "b_cart", "b_pivot")] == [
+        0.2, 1.0, 1.0, 9.81, 0.0, 0.0]
+    assert [d.variable.name for d in md.derivatives] == ["der(x)", "der(x_dot)", "der(phi)", "der(phi_dot)"]
+    assert md.numberOfEventIndicators == 2
+
+
+def test_archive_holds_sources_and_binary_and_exports_only_fmi2_symbols(fmu_path: Path, tmp_path: Path) -> None:
+    with zipfile.ZipFile(fmu_path) as zf:
+        names = set(zf.namelist())
+        zf.extract("binaries/linux64/CartPole.so", tmp_path)
+    assert {"modelDescription.xml", "sources/fmi2_framework.c", "sources/cartpole.c", "sources/model.h",
+            "binaries/linux64/CartPole.so"} <= names
+    if not shutil.which("nm"):
+        pytest.skip("nm not available")
+    out = subprocess.run(["nm", "-D", "--defined-only", str(tmp_path / "binaries/linux64/CartPole.so")],
+                         capture_output=True, text=True, check=True).stdout
+    symbols = [line.split()[-1] for line in out.splitlines() if line.split()[1] in "TtDdBbRr"]
+    assert symbols and all(s.startswith("fmi2") for s in symbols), symbols
+    assert "fmi2DoStep" in symbols and "fmi2GetDerivatives" in symbols and len(symbols) == 44
+
+
+def test_cache_hit_force_and_out(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, fmu_path: Path) -> None:
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(fmu_path.parent))
+    before = fmu_path.stat().st_mtime_ns
+    assert build.build_fmu() == fmu_path and fmu_path.stat().st_mtime_ns == before  # cached: not rebuilt
+    copied = build.build_fmu(tmp_path)
+    assert copied == (tmp_path / "CartPole.fmu").resolve() and copied.read_bytes() == fmu_path.read_bytes()
+    other = tmp_path / "fresh"
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(other))
+    first = build.build_fmu()
+    mtime = first.stat().st_mtime_ns
+    assert build.build_fmu(force=True) == first and first.stat().st_mtime_ns >= mtime
+    assert first.parent == other
+
+
+def test_no_compiler_is_one_line_error(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))
+    with pytest.raises(FmuError, match=r"^no C compiler found: '/nonexistent/cc'"):
+        build.build_fmu()
+
+
+def test_compile_error_reports_first_error_line(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    src = tmp_path / "c"
+    shutil.copytree(build.SOURCE_DIR, src)
+    (src / "cartpole.c").write_text((src / "cartpole.c").read_text() + "\nstatic int unused_fn(void) { return 0; }\n")
+    monkeypatch.setattr(build, "SOURCE_DIR", src)
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(FmuError, match=r"compiling the FMU failed: .*cartpole.c.*unused_fn"):
+        build.build_fmu()  # -Werror turns the unused-function warning into the error
+
+
+def test_cli_prints_path_last_and_errors_exit_2(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture,
+                                                fmu_path: Path, tmp_path: Path) -> None:
+    from hil.cli import main
+
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(fmu_path.parent))
+    assert main(["build-fmu", "--out", str(tmp_path / "x.fmu")]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == str((tmp_path / "x.fmu").resolve())
+    monkeypatch.setenv("CC", "no-such-compiler-xyz")
+    assert main(["build-fmu", "--force"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: no C compiler found")
