@@ -1,0 +1,149 @@
+"""Claims, tables and figures of merit of the paper reproduction, on synthetic inputs (fast, no runs)."""
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from hil.paper_claims import CLAIMS, evaluate
+from hil.paper_tables import (PAPER_TABLE2, PAPER_TABLE3, TABLE2_COLUMNS, TABLE2_GROUPS, TABLE2_ROWS,
+                              TABLE3_COLUMNS, TABLE3_ROWS, case_metrics, is_stabilized, response_time, table2,
+                              table3)
+
+
+def _control(ts_x, ts_phi, over=0.9, under=-0.15, stable=True):
+    return {"stabilized": stable, "settling_time_x_s": ts_x, "settling_time_phi_s": ts_phi,
+            "overshoot_x_m": over, "undershoot_phi_rad": under}
+
+
+def _observer(rms, peak, response, ts_x=5.5, ts_phi=4.0, over=0.8, under=-0.2):
+    return {**_control(ts_x, ts_phi, over, under), "rms_error": rms, "max_error": peak, "min_error": 1e-9,
+            "response_s": response}
+
+
+def _metrics():
+    """One condition shaped as the paper reports it: every claim should hold."""
+    return {
+        "controllers": {"integrated": _control(3.6, 3.2, 0.92, -0.19), "lqr": _control(5.0, 4.0, 0.95, -0.14),
+                        "ref11": _control(8.0, 4.6, 0.99, -0.12)},
+        "observers": {"hoicd": _observer(2.1, 10.9, 0.4, over=0.7, under=-0.15),
+                      "eso": _observer(6.5, 47.6, 0.08, over=0.8, under=-0.2)},
+        "observers_disturbed": {"hoicd": _observer(2.2, 11.0, 0.4, over=0.7, under=-0.15),
+                                "eso": _observer(7.0, 47.8, 0.08, over=0.8, under=-0.2)},
+    }
+
+
+def _verdicts(metrics):
+    return {c["id"]: c["verdicts"]["x"] for c in evaluate({"x": metrics})}
+
+
+def test_every_claim_confirmed_on_the_papers_own_numbers():
+    assert set(_verdicts(_metrics()).values()) == {"confirmed"}
+    assert len({c.id for c in CLAIMS}) == len(CLAIMS)
+
+
+def test_swapping_the_observers_changes_the_verdicts():
+    m = _metrics()
+    for exp in ("observers", "observers_disturbed"):
+        m[exp]["hoicd"], m[exp]["eso"] = m[exp]["eso"], m[exp]["hoicd"]
+    v = _verdicts(m)
+    for claim in ("hoicd_lower_rms", "hoicd_lower_peak", "eso_faster", "eso_larger_excursions"):
+        assert v[claim] == "not confirmed", claim
+    assert v["integrated_fastest_x"] == "confirmed"  # the controllers' claims do not depend on the observers
+
+
+def test_swapping_integrated_and_lqr_changes_the_controller_verdicts():
+    m = _metrics()
+    c = m["controllers"]
+    c["integrated"], c["lqr"] = c["lqr"], c["integrated"]
+    v = _verdicts(m)
+    assert v["integrated_fastest_x"] == v["integrated_fastest_phi"] == "not confirmed"
+
+
+def test_a_missing_figure_makes_a_claim_undecided_and_a_failure_wins():
+    m = _metrics()
+    m["controllers"]["ref11"]["settling_time_x_s"] = None  # never settles in the window
+    assert _verdicts(m)["integrated_fastest_x"] == "undecided"
+    m["controllers"]["lqr"]["settling_time_x_s"] = 1.0
+    assert _verdicts(m)["integrated_fastest_x"] == "not confirmed"
+
+
+def test_disturbance_and_stability_claims_follow_their_inputs():
+    m = _metrics()
+    m["observers_disturbed"]["eso"]["rms_error"] = 6.0  # lower than without disturbance
+    m["observers_disturbed"]["hoicd"]["stabilized"] = False
+    m["observers"]["eso"]["settling_time_x_s"] = 9.0  # far from "about 5.5 s" and not similar to hoicd
+    v = _verdicts(m)
+    assert v["disturbance_increases_errors"] == "not confirmed"
+    assert v["stable_with_disturbance"] == "not confirmed"
+    assert v["settling_about_5_5_and_4"] == "not confirmed"
+    assert v["observers_similar_settling"] == "not confirmed"
+
+
+def test_tables_carry_every_cell_and_the_relative_difference():
+    m = _metrics()
+    t2 = table2(m["controllers"])
+    assert set(t2) == set(TABLE2_ROWS)
+    for row in TABLE2_ROWS:
+        for group in TABLE2_GROUPS:
+            for col in TABLE2_COLUMNS:
+                cell = t2[row][group][col]
+                assert cell["paper"] == PAPER_TABLE2[row][group][col]
+                assert cell["rel_diff"] == pytest.approx((cell["ours"] - cell["paper"]) / abs(cell["paper"]))
+    assert t2["Settling time (s)"]["Cart position (x_d)"]["LQR"]["ours"] == 5.0
+    t3 = table3(m)
+    assert set(t3) == set(TABLE3_ROWS)
+    for row in TABLE3_ROWS:
+        assert set(t3[row]) == set(TABLE3_COLUMNS)
+        assert t3[row]["Without disturbance"]["paper"] == PAPER_TABLE3[row]["Without disturbance"]
+    cell = t3["The root mean square error (extended)"]["With disturbance"]
+    assert cell["ours"] == 7.0 and cell["rel_diff"] == pytest.approx((7.0 - 7.0462) / 7.0462)
+    assert t3["Response time (high-order) (s)"]["With disturbance"]["rel_diff"] is None  # no published value
+
+
+def test_response_time_of_an_exponential_error_matches_the_closed_form():
+    tau, peak, threshold = 0.05, 10.0, 0.5
+    t = np.arange(0.0, 2.0, 1e-4)
+    err = peak * np.exp(-t / tau)
+    assert response_time(t, err, threshold) == pytest.approx(tau * math.log(peak / threshold), abs=2e-4)
+    # A burst outside the band within the dwell (0.1 s) after the first entry delays the response to its end;
+    # a burst later than that does not.
+    late = err.copy()
+    late[(t > 0.5) & (t < 0.52)] = 1.0
+    assert response_time(t, late, threshold) == pytest.approx(tau * math.log(peak / threshold), abs=2e-4)
+    err[(t > 0.18) & (t < 0.2)] = 1.0
+    assert response_time(t, err, threshold) == pytest.approx(0.2, abs=2e-4)
+    assert response_time(t, np.ones_like(t), threshold) is None
+
+
+def test_case_metrics_of_a_decaying_oscillation():
+    t = np.arange(0.0, 10.0, 1e-3)
+    phi = 0.35 * np.exp(-t) * np.cos(2 * t)
+    trace = {"t": t, "x": 0.5 * np.sin(t) * np.exp(-t), "x_dot": 0 * t, "phi": phi,
+             "phi_dot": np.gradient(phi, t), "u": 0 * t}
+    trace["phi_dot_hat"] = trace["phi_dot"]  # exact states: no observer statistics
+    m = case_metrics(trace)
+    assert m["stabilized"] and "rms_error" not in m
+    assert m["undershoot_phi_rad"] == pytest.approx(float(phi.min()))
+    # |phi| <= 0.35 exp(-t) falls under 2% of its peak (0.35 at t = 0) at t = ln 50; the cosine only makes
+    # the last exit earlier.
+    assert 0 < m["settling_time_phi_s"] <= math.log(50) + 1e-3
+    trace["phi_dot_hat"] = trace["phi_dot"] + 0.1
+    m = case_metrics(trace)
+    assert m["rms_error"] == pytest.approx(0.1) and m["max_error"] == pytest.approx(0.1)
+    assert not is_stabilized({**trace, "phi": phi + 0.1})
+
+
+def test_report_and_json_follow_the_results(tmp_path):
+    from hil.paper_report import _claims_lines
+
+    m = _metrics()
+    swapped = copy.deepcopy(m)
+    for exp in ("observers", "observers_disturbed"):
+        swapped[exp]["hoicd"], swapped[exp]["eso"] = swapped[exp]["eso"], swapped[exp]["hoicd"]
+    conds = ("paper", "ideal_rig", "realistic_rig")
+    before = "\n".join(_claims_lines(evaluate({c: m for c in conds})))
+    after = "\n".join(_claims_lines(evaluate({c: swapped for c in conds})))
+    assert "not confirmed" not in before and "not confirmed" in after
