@@ -87,10 +87,13 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
 
 def stabilizes(law: str, phi0: float, *, gains: dict[str, Any] | None = None, duration: float = 20.0,
                tol_phi: float = 1e-3, tol_x: float = 1e-2) -> bool:
-    """True when the law brings [0, 0, phi0, 0] (exact states) to |phi| < tol_phi and |x| < tol_x by `duration`."""
+    """True when the law brings [0, 0, phi0, 0] (exact states) to |phi| < tol_phi and |x| < tol_x by `duration`.
+
+    For "ts" only phi is judged: the PDC law acts on [phi, phi_dot] and leaves the cart drifting.
+    """
     r = simulate_closed_loop(law, gains=gains, phi0=phi0, duration=duration, sample_dt=0.01)
-    return bool(not r["fell"] and abs(r["phi"][-1]) < tol_phi and abs(r["x"][-1]) < tol_x
-                and np.all(np.isfinite(r["x"])))
+    x_ok = law == "ts" or abs(r["x"][-1]) < tol_x
+    return bool(not r["fell"] and abs(r["phi"][-1]) < tol_phi and x_ok and np.all(np.isfinite(r["x"])))
 
 
 def region_of_attraction(law: str, *, gains: dict[str, Any] | None = None, hi: float = math.pi / 2,

@@ -1,0 +1,75 @@
+"""Beyond the paper: settling and overshoot of each law, the integrated controller's slow cart mode, and the
+region of attraction along phi0. ``python -m controller.study`` prints the tables of controller/DESIGN.md."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from controller.design import DesignConfig, design, linearize_plant
+from controller.laws import LAWS
+from controller.metrics import overshoot, settling_time, undershoot
+from controller.simulate import region_of_attraction, simulate_closed_loop
+
+
+def response(law: str, gains: dict[str, Any], observer: str = "none", duration: float = 15.0) -> dict[str, Any]:
+    """Table 2's four figures from phi0 = pi/9 (2 % band)."""
+    r = simulate_closed_loop(law, observer, gains=gains, duration=duration)
+    return {"settling_x_s": settling_time(r["t"], r["x"]), "settling_phi_s": settling_time(r["t"], r["phi"]),
+            "overshoot_x_m": overshoot(r["x"]), "undershoot_phi_rad": undershoot(r["phi"])}
+
+
+def linear_poles(law: str, gains: dict[str, Any]) -> np.ndarray:
+    """Closed-loop poles at the upright equilibrium (the PDC gain blended at phi = phi_dot = 0)."""
+    from controller.laws import make_law
+
+    a, b = linearize_plant(_params(gains))
+    u = make_law(law, gains)
+    h = 1e-7  # the laws are linear near 0 (memberships constant there): finite differences give the gain
+    k = np.array([-(u(*(h * e)) - u(*(-h * e))) / (2 * h) for e in np.eye(4)])
+    return np.sort_complex(np.linalg.eigvals(a - b @ k.reshape(1, 4)))
+
+
+def _params(gains):
+    from plant_fmu.reference import PlantParams
+
+    return PlantParams(**gains["plant"])
+
+
+def _fmt(v):
+    return "never" if v is None else f"{v:.3f}"
+
+
+def main() -> None:
+    base = design()
+    print("| law | x settling (s) | phi settling (s) | x overshoot (m) | phi undershoot (rad) | slowest pole |")
+    print("|---|---|---|---|---|---|")
+    for law in LAWS:
+        m = response(law, base)
+        slow = min(linear_poles(law, base), key=lambda p: abs(p.real))
+        print(f"| {law} | {_fmt(m['settling_x_s'])} | {_fmt(m['settling_phi_s'])} | {m['overshoot_x_m']:.3f} | "
+              f"{m['undershoot_phi_rad']:.3f} | {slow.real:.3f}{slow.imag:+.3f}j |")
+    print("\nintegrated controller vs design choices (LMI-certified designs only):")
+    print("| phi_max | phi_dot_max | decay rate | u_ts_max | x settling | phi settling | x overshoot | slowest pole |")
+    print("|---|---|---|---|---|---|---|---|")
+    variants = [(math.pi / 4, 4.0, 0.0, 20.0), (math.pi / 4, 4.0, 1.0, 20.0), (math.pi / 4, 4.0, 2.0, 20.0),
+                (math.pi / 6, 2.0, 0.0, 20.0), (math.pi / 6, 2.0, 2.0, 20.0), (math.pi / 4, 4.0, 0.0, 5.0),
+                (math.pi / 4, 4.0, 0.0, 2.0), (math.pi / 4, 4.0, 0.0, 1.0)]
+    for phi_max, phi_dot_max, alpha, ubound in variants:
+        try:
+            g = design(DesignConfig(phi_max=phi_max, phi_dot_max=phi_dot_max, decay_rate=alpha, u_ts_max=ubound))
+        except Exception as exc:  # noqa: BLE001 - report infeasible variants in the table
+            print(f"| {phi_max:.3f} | {phi_dot_max:g} | {alpha:g} | {ubound:g} | {type(exc).__name__} | | | |")
+            continue
+        m = response("integrated", g)
+        slow = min(linear_poles("integrated", g), key=lambda p: abs(p.real))
+        print(f"| {phi_max:.3f} | {phi_dot_max:g} | {alpha:g} | {ubound:g} | {_fmt(m['settling_x_s'])} | "
+              f"{_fmt(m['settling_phi_s'])} | {m['overshoot_x_m']:.3f} | {slow.real:.3f}{slow.imag:+.3f}j |")
+    print("\nregion of attraction along phi0 (phi_dot0 = 0, exact states, no saturation, 20 s, tol 1e-3 rad):")
+    for law in LAWS:
+        print(f"  {law}: {region_of_attraction(law, gains=base):.3f} rad")
+
+
+if __name__ == "__main__":
+    main()
