@@ -31,7 +31,7 @@ class DesignConfig:
     """Inputs of the design; validated on construction.
 
     phi_max, phi_dot_max : the T-S operating region |phi| <= phi_max, |phi_dot| <= phi_dot_max. The defaults
-        (pi/4 rad, 4 rad/s) cover the paper's runs from pi/9 (peak |phi_dot| about 1.2 rad/s) with margin.
+        (pi/4 rad, 4 rad/s) cover the paper's runs from pi/9 (peak |phi_dot| about 1.44 rad/s) with margin.
     decay_rate : alpha >= 0; the LMIs then certify V_dot <= -2 alpha V for every rule pair.
     u_ts_max : bound (N) on |F_m x_bar| over the certified ellipsoid; keeps the LMI gains moderate.
     ref11_M, ref11_N : LQR weights of each rule of the ref [11] controller (the paper's M and N by default).
