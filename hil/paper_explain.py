@@ -80,10 +80,13 @@ def explain(metrics: Mapping[str, Any], extra: Mapping[str, Any], gains: Mapping
         f"we derived from |phi| <= {math.degrees(di['phi_max']):.0f} deg and |phi_dot| <= {di['phi_dot_max']:g} "
         "rad/s (z1 in [" + ", ".join(f"{v:.4f}" for v in gains['ts']['bounds']['z1']) + "], z4 in [" +
         ", ".join(f"{v:.3f}" for v in gains["ts"]["bounds"]["z4"]) + "]), solved with "
-        f"{di['solver']} and a decay rate of {di['decay_rate']:g}. LMIs have many solutions: the feasibility "
-        "problem returns one of them, and the integrated and ref [11] rows of Table 2 depend on which. Our "
-        "integrated controller is therefore not the paper's, and the ordering of the controllers in Table 2 "
-        "is a property of the particular gains, not of the method.",
+        f"{di['solver']}, a decay rate of {di['decay_rate']:g} and, since the LMIs alone are homogeneous, a "
+        "certified invariant ellipsoid in the region with a bound on the PDC force, maximising log det S "
+        "(controller/DESIGN.md). Any feasible point is as valid as another, and the integrated and ref [11] "
+        "rows of Table 2 depend on the point: our integrated controller is not the paper's. In ours the PDC "
+        "term stiffens the angle loop and slows the cart mode (DESIGN.md tabulates the slowest pole and the "
+        "settling times over several regions and decay rates), so the ordering of Table 2 is a property of "
+        "the particular gains, not of the method.",
         "",
     ]
     text += _observer_init_text(ref, extra)
