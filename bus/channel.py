@@ -30,7 +30,9 @@ a lower-ID frame submitted at the same instant still wins arbitration.
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
+import os
 import random
 from dataclasses import dataclass
 from typing import Any
@@ -389,13 +391,12 @@ class LockstepLink:
         Passed to :class:`Channel`.
     """
 
-    _count = 0
+    _names = itertools.count(1)
 
     def __init__(self, config: ChannelConfig | None = None, *, channel_name: str | None = None,
                  log: Any = None) -> None:
         if channel_name is None:
-            LockstepLink._count += 1
-            channel_name = f"cartpole-hil-{id(self):x}-{LockstepLink._count}"
+            channel_name = f"cartpole-hil-{os.getpid()}-{next(LockstepLink._names)}"
         self.channel_name = channel_name
         self.channel = Channel(config, log=log, nodes=NODES)
         self._buses: dict[str, can.BusABC] = {}
@@ -406,7 +407,6 @@ class LockstepLink:
         except Exception:
             self.shutdown()
             raise
-        self._closed = False
 
     def bus(self, node: str) -> can.BusABC:
         """The python-can bus of ``node`` (``"plant"`` or ``"controller"``)."""
@@ -438,7 +438,6 @@ class LockstepLink:
         """Shut the python-can buses down; safe to call twice."""
         for bus in self._buses.values():
             bus.shutdown()
-        self._closed = True
 
     def __enter__(self) -> "LockstepLink":
         return self

@@ -1,0 +1,290 @@
+"""Channel model: arbitration, queueing, bus load, latency/jitter/loss statistics, reproducibility, links, logs."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import can
+import pytest
+
+from bus.canbus import open_bus
+from bus.canlog import CanLogWriter
+from bus.channel import ERROR_FRAME_BITS, Channel, ChannelConfig, LockstepLink
+from bus.codec import RX_BAD_CRC, RX_COUNTER_SKIP, RX_OK, EncoderRx, EncoderTx, ForceTx, FrameLayout
+from bus.timing import frame_bits
+from hil.errors import BusError, ConfigError
+
+LAYOUT = FrameLayout.load()
+
+
+def _msg(can_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+def _drain(ch: Channel) -> list:
+    out = []
+    while (t := ch.next_event_time()) < math.inf:
+        out += ch.pop_due(t)
+    return out
+
+
+def test_arbitration_and_queueing_with_three_nodes() -> None:
+    cfg = ChannelConfig(bitrate=500_000, latency_s=0.0)
+    ch = Channel(cfg, nodes=("a", "b", "c"))
+    frames = {0x300: ("a", b"\x01\x02"), 0x200: ("b", b"\xff" * 8), 0x100: ("c", b"")}
+    for can_id, (node, data) in frames.items():  # all at t=0, highest ID submitted first
+        ch.submit(0.0, _msg(can_id, data), node)
+    ch.pop_due(10e-6)  # time moves on while 0x100 is on the bus
+    ch.submit(10e-6, _msg(0x050, b"\x00"), "a")  # waits for the bus, then beats the waiting 0x200 and 0x300
+    got = _drain(ch)
+    order = [d.msg.arbitration_id for d in got if d.receiver == ("b" if d.sender != "b" else "c")]
+    assert order == [0x100, 0x050, 0x200, 0x300]
+    assert {(d.msg.arbitration_id, d.receiver) for d in got} == {
+        (0x100, "a"), (0x100, "b"), (0x050, "b"), (0x050, "c"), (0x200, "a"), (0x200, "c"), (0x300, "b"),
+        (0x300, "c")}
+    # back to back on the bus: each frame starts when the previous one (IFS included) ends
+    start, expected = 0.0, {}
+    for can_id, data in [(0x100, b""), (0x050, b"\x00"), (0x200, b"\xff" * 8), (0x300, b"\x01\x02")]:
+        bits = frame_bits(can_id, data)
+        expected[can_id] = start + (bits - 3) / cfg.bitrate
+        start += bits / cfg.bitrate
+    for d in got:
+        assert d.msg.timestamp == pytest.approx(expected[d.msg.arbitration_id], abs=1e-12)
+    assert ch.busy_time_s == pytest.approx(start)
+    assert ch.frames_sent == ch.frames_delivered == 4
+
+
+def test_lower_id_submitted_at_the_same_instant_still_wins() -> None:
+    ch = Channel(ChannelConfig(latency_s=0.0))
+    ch.submit(0.0, _msg(0x110, bytes(4)), "controller")
+    t_force_alone = ch.next_event_time()  # look-ahead must not commit the transmission
+    ch.submit(0.0, _msg(0x100, bytes(7)), "plant")
+    got = _drain(ch)
+    assert [d.msg.arbitration_id for d in got] == [0x100, 0x110]
+    assert got[1].msg.timestamp > t_force_alone
+
+
+def test_bus_load_of_default_traffic_matches_hand_calculation() -> None:
+    ch = Channel(ChannelConfig())
+    etx, ftx = EncoderTx(LAYOUT), ForceTx(LAYOUT)
+    hand_bits = 0
+    for k in range(1000):  # 1 s of traffic: EncoderAngle at each ms, ForceCommand when it has arrived
+        t = k * 1e-3
+        ch.pop_due(t)
+        data = etx.pack(0.3 * math.sin(k / 50), 0.01 * k)
+        ch.submit(t, _msg(LAYOUT.encoder_id, data), "plant")
+        hand_bits += frame_bits(LAYOUT.encoder_id, data)
+        t_rx = ch.next_event_time()
+        ch.pop_due(t_rx)
+        data = ftx.pack(5.0 * math.cos(k / 30), 0)
+        ch.submit(t_rx, _msg(LAYOUT.force_id, data), "controller")
+        hand_bits += frame_bits(LAYOUT.force_id, data)
+    ch.pop_due(1.0)
+    assert ch.bus_load(1.0) == pytest.approx(hand_bits / 1e6 / 1.0, rel=1e-9)
+    # by hand: 7-byte frame 47 + 56 bits, 4-byte frame 47 + 32 bits, plus 0..22 and 0..16 stuff bits, at 1 Mbit/s
+    assert (103 + 79) / 1000 <= ch.bus_load(1.0) <= (125 + 95) / 1000
+    assert ch.frames_delivered == 2000
+
+
+def _independent_traffic(cfg: ChannelConfig, n: int) -> tuple[Channel, list]:
+    """``n`` EncoderAngle frames 1 ms apart (no queueing); the channel and its deliveries."""
+    ch, out = Channel(cfg), []
+    etx = EncoderTx(LAYOUT)
+    for k in range(n):
+        out += ch.pop_due(k * 1e-3)
+        ch.submit(k * 1e-3, _msg(LAYOUT.encoder_id, etx.pack(0.001 * k, 0.0)), "plant")
+    out += ch.pop_due(n * 1e-3 + 1.0)
+    return ch, out
+
+
+def test_latency_jitter_and_loss_statistics_match_config() -> None:
+    n, lat, jit, drop = 20_000, 100e-6, 40e-6, 0.1
+    ch, got = _independent_traffic(ChannelConfig(latency_s=lat, jitter_s=jit, drop_rate=drop, seed=7), n)
+    lost = ch.frames_dropped / n
+    assert abs(lost - drop) <= 4 * math.sqrt(drop * (1 - drop) / n)
+    assert ch.frames_delivered + ch.frames_dropped == n == ch.frames_sent
+    # latency = wire time to the end of EOF (exact, from the delivered payload) + latency_s + U[0, jitter_s]
+    jitter = [d.latency - lat - (frame_bits(d.msg.arbitration_id, d.msg.data) - 3) / 1e6 for d in got]
+    m = len(jitter)
+    assert m == ch.frames_delivered and min(jitter) >= -1e-12 and max(jitter) <= jit + 1e-12
+    mean = sum(jitter) / m
+    assert abs(mean - jit / 2) <= 4 * jit / math.sqrt(12 * m)
+    var = sum((j - mean) ** 2 for j in jitter) / (m - 1)
+    assert var == pytest.approx(jit**2 / 12, rel=0.05)  # 4 standard errors of the variance (1.3 % here)
+    assert ch.latency_mean_s == pytest.approx(sum(d.latency for d in got) / m)
+    assert ch.latency_max_s == max(d.latency for d in got)
+
+
+def test_burst_loss_fraction_and_burst_lengths() -> None:
+    n, q, length = 30_000, 0.01, 5
+    ch = Channel(ChannelConfig(burst_drop_rate=q, burst_length=length, seed=3))
+    etx, lost = EncoderTx(LAYOUT), []
+    for k in range(n):
+        ch.submit(k * 1e-3, _msg(LAYOUT.encoder_id, etx.pack(0.0, 0.0)), "plant")
+        before = ch.frames_delivered
+        ch.pop_due(k * 1e-3 + 0.5e-3)
+        lost.append(ch.frames_delivered == before)
+    expected = q * length / (1 - q + q * length)
+    bursts = expected * n / length
+    assert abs(sum(lost) / n - expected) <= 5 * length * math.sqrt(bursts) / n
+    runs, run = [], 0
+    for flag in lost + [False]:
+        if flag:
+            run += 1
+        elif run:
+            runs.append(run)
+            run = 0
+    assert all(r % length == 0 for r in runs)  # bursts only, each exactly burst_length (adjacent ones merge)
+
+
+def test_wire_bit_errors_cost_retransmissions_and_time() -> None:
+    n, p = 10_000, 0.1
+    ch, _ = _independent_traffic(ChannelConfig(latency_s=0.0, bit_error_rate=p, seed=11), n)
+    # attempts per frame are geometric: expected failures p / (1 - p)
+    expect = p / (1 - p) * n
+    assert abs(ch.retransmissions - expect) <= 4 * math.sqrt(n * p) / (1 - p)
+    assert ch.frames_delivered == n and ch.frames_dropped == 0
+    clean, _ = _independent_traffic(ChannelConfig(latency_s=0.0, seed=11), n)
+    extra = ch.busy_time_s - clean.busy_time_s
+    # each aborted attempt wastes between 1 + 17 bits and a whole frame + 17 bits
+    bits = frame_bits(LAYOUT.encoder_id, bytes(7))
+    assert ch.retransmissions * (1 + ERROR_FRAME_BITS) / 1e6 <= extra
+    assert extra <= ch.retransmissions * (bits + 40 + ERROR_FRAME_BITS) / 1e6
+    assert max(ch.latencies) > max(clean.latencies)
+
+
+def test_every_bit_error_abandons_the_frame_at_bus_off() -> None:
+    ch, _ = _independent_traffic(ChannelConfig(bit_error_rate=1.0), 3)
+    assert ch.frames_delivered == 0 and ch.frames_dropped == 3 and ch.retransmissions == 3 * 31
+
+
+def test_payload_faults_are_caught_by_crc8() -> None:
+    n, rate = 5000, 0.05
+    ch = Channel(ChannelConfig(payload_fault_rate=rate, seed=5))
+    etx, erx, bad = EncoderTx(LAYOUT), EncoderRx(LAYOUT), 0
+    for k in range(n):
+        ch.submit(k * 1e-3, _msg(LAYOUT.encoder_id, etx.pack(0.01 * k, 0.0)), "plant")
+        for d in ch.pop_due(k * 1e-3 + 0.5e-3):
+            status = erx.unpack(d.msg.data)
+            bad += status == RX_BAD_CRC
+            assert status in (RX_OK, RX_BAD_CRC, RX_COUNTER_SKIP)  # a skip follows each rejected frame
+    assert abs(ch.frames_corrupted / n - rate) <= 4 * math.sqrt(rate * (1 - rate) / n)
+    assert bad == ch.frames_corrupted > 0
+    assert erx.errors[RX_COUNTER_SKIP] <= bad
+
+
+def test_same_seed_same_sequence() -> None:
+    cfg = ChannelConfig(jitter_s=30e-6, drop_rate=0.05, burst_drop_rate=0.01, bit_error_rate=0.05,
+                        payload_fault_rate=0.05, seed=42)
+
+    def trace(c: ChannelConfig) -> tuple:
+        ch, got = _independent_traffic(c, 2000)
+        return ([(d.msg.timestamp, bytes(d.msg.data)) for d in got], ch.frames_dropped, ch.retransmissions,
+                ch.frames_corrupted)
+
+    assert trace(cfg) == trace(cfg)
+    assert trace(cfg) != trace(ChannelConfig(**{**cfg.__dict__, "seed": 43}))
+
+
+def test_time_contract_and_nodes() -> None:
+    ch = Channel()
+    ch.submit(1e-3, _msg(0x100, bytes(7)), "plant")
+    with pytest.raises(BusError, match="before the channel time"):
+        ch.submit(0.5e-3, _msg(0x100, bytes(7)), "plant")
+    with pytest.raises(BusError, match="unknown CAN node 'pump'"):
+        ch.submit(2e-3, _msg(0x100, bytes(7)), "pump")
+    assert Channel().next_event_time() == math.inf
+
+
+@pytest.mark.parametrize("field, value", [("latency_s", -1e-6), ("jitter_s", -1.0), ("drop_rate", 1.5),
+                                          ("drop_rate", -0.1), ("burst_drop_rate", 2), ("bit_error_rate", -1),
+                                          ("payload_fault_rate", 1.01), ("bitrate", 0), ("bitrate", -500000),
+                                          ("burst_length", 0)])
+def test_channel_config_errors_name_field_and_value(field: str, value: object) -> None:
+    with pytest.raises(ConfigError, match=rf"{field}.*{value}"):
+        ChannelConfig(**{field: value})
+
+
+def test_lockstep_link_carries_frames_on_python_can() -> None:
+    etx, erx = EncoderTx(LAYOUT), EncoderRx(LAYOUT)
+    with LockstepLink(ChannelConfig(latency_s=20e-6)) as link, LockstepLink() as other:
+        link.send("plant", 0.0, _msg(LAYOUT.encoder_id, etx.pack(0.2, -0.1)))
+        t = link.next_event_time()
+        assert link.advance(t - 1e-9) == [] and link.recv("controller") is None
+        (d,) = link.advance(t)
+        msg = link.recv("controller")
+        assert msg is not None and msg.timestamp == t == d.msg.timestamp and msg.is_rx
+        assert erx.unpack(msg.data) == RX_OK and erx.phi == pytest.approx(0.2, abs=1e-3)
+        assert link.recv("plant") is None and other.recv("controller") is None  # no echo, no cross-talk
+    link.shutdown()  # a second shutdown is harmless
+
+
+def _logged_run(path: Path) -> tuple[list[can.Message], Channel, int]:
+    written: list[can.Message] = []
+    to_controller = 0
+    log = CanLogWriter(path)
+    original = log.write
+    log.write = lambda m: (written.append(m), original(m))  # type: ignore[method-assign]
+    cfg = ChannelConfig(jitter_s=10e-6, drop_rate=0.05, bit_error_rate=0.05, seed=9)
+    with LockstepLink(cfg, log=log) as link:
+        etx, ftx = EncoderTx(LAYOUT), ForceTx(LAYOUT)
+        for k in range(300):
+            t = k * 1e-3
+            to_controller += sum(d.receiver == "controller" for d in link.advance(t))
+            link.send("plant", t, _msg(LAYOUT.encoder_id, etx.pack(0.001 * k, 0.0)))
+            t_rx = link.next_event_time()
+            if t_rx < t + 1e-3:
+                to_controller += sum(d.receiver == "controller" for d in link.advance(t_rx))
+                link.send("controller", t_rx, _msg(LAYOUT.force_id, ftx.pack(0.1 * k, 0)))
+        to_controller += sum(d.receiver == "controller" for d in link.advance(1.0))
+    log.stop()
+    log.stop()
+    return written, link.channel, to_controller
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_logs_read_back_frame_for_frame(tmp_path: Path, suffix: str) -> None:
+    written, ch, to_controller = _logged_run(tmp_path / f"can{suffix}")
+    reader = can.BLFReader if suffix == ".blf" else can.ASCReader
+    back = list(reader(str(tmp_path / f"can{suffix}")))
+    assert len(back) == len(written) > 500
+    t0 = written[0].timestamp if suffix == ".asc" else 0.0  # ASC stores times relative to the first event
+    for w, r in zip(written, back):
+        assert r.is_error_frame == w.is_error_frame
+        if not w.is_error_frame:
+            assert (r.arbitration_id, bytes(r.data), r.is_rx) == (w.arbitration_id, bytes(w.data), w.is_rx)
+        assert r.timestamp == pytest.approx(w.timestamp - t0, abs=1e-6)
+    times = [w.timestamp for w in written]
+    assert times == sorted(times)
+    rx = [w for w in written if w.is_rx and not w.is_error_frame]
+    tx = [w for w in written if not w.is_rx and not w.is_error_frame]
+    assert {w.arbitration_id for w in rx} == {LAYOUT.encoder_id}  # controller-side view
+    assert {w.arbitration_id for w in tx} == {LAYOUT.force_id}
+    assert len(rx) == to_controller  # frames lost on the way to the controller are not in its log
+    assert len(tx) + len(rx) + ch.frames_dropped >= ch.frames_sent - 1  # only abandoned/in-flight frames missing
+    assert sum(w.is_error_frame for w in written) == ch.retransmissions
+
+
+def test_log_writer_refuses_unknown_suffix(tmp_path: Path) -> None:
+    with pytest.raises(BusError, match=r"\.txt"):
+        CanLogWriter(tmp_path / "can.txt")
+
+
+def test_open_bus_errors(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(BusError, match=r"unknown CAN interface 'canbus9000' \(known: .*socketcan.*virtual"):
+        open_bus("canbus9000", "x")
+    with pytest.raises(BusError, match="'pcan' channel 'PCAN_USBBUS1' at 500000 bit/s"):
+        open_bus("pcan", "PCAN_USBBUS1", 500000)  # no PCAN driver on this machine
+
+    def refuse(**kwargs):
+        raise can.CanInitializationError(f"bitrate {kwargs['bitrate']} not supported\nby this device")
+
+    monkeypatch.setattr(can, "Bus", refuse)
+    with pytest.raises(BusError, match=r"'kvaser' channel '0' at 123 bit/s: bitrate 123 not supported by this"):
+        open_bus("kvaser", "0", 123)
+
+
+def test_open_bus_virtual() -> None:
+    with open_bus("virtual", "bus-test-open", 500_000) as a, open_bus("virtual", "bus-test-open") as b:
+        a.send(_msg(0x100, b"\x01"))
+        assert bytes(b.recv(1.0).data) == b"\x01"
