@@ -296,14 +296,13 @@ class Channel:
         self.busy_time_s += f.bits * self._bit_s
         if f.sender == self._log_node and self.log is not None:
             tx = can.Message(timestamp=eof, arbitration_id=f.msg.arbitration_id, is_extended_id=False,
-                             data=f.msg.data, is_rx=False)
+                             data=bytes(f.msg.data), is_rx=False)
             heapq.heappush(self._log_events, (eof, self._next_seq(), tx))
         if t_del is None:
             self.frames_dropped += 1
             return
-        data = f.msg.data
+        data = bytearray(f.msg.data)  # a copy: python-can Messages keep a bytearray they are given
         if f.fault_bit >= 0:
-            data = bytearray(data)
             data[f.fault_bit >> 3] ^= 1 << (f.fault_bit & 7)
             self.frames_corrupted += 1
         last = self._state.last_delivery
