@@ -116,6 +116,11 @@ class Delivery:
     t_submit: float
     latency: float  # delivery time - submit time, s
 
+    @property
+    def message(self) -> can.Message:
+        """Same as :attr:`msg`."""
+        return self.msg
+
 
 class _Frame:
     """A submitted frame with its pre-drawn fate."""
