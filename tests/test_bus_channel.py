@@ -213,7 +213,7 @@ def test_lockstep_link_carries_frames_on_python_can() -> None:
         assert link.advance(t - 1e-9) == [] and link.recv("controller") is None
         (d,) = link.advance(t)
         msg = link.recv("controller")
-        assert msg is not None and msg.timestamp == t == d.msg.timestamp and msg.is_rx
+        assert msg is not None and msg.timestamp == t == d.message.timestamp and msg.is_rx
         assert erx.unpack(msg.data) == RX_OK and erx.phi == pytest.approx(0.2, abs=1e-3)
         assert link.recv("plant") is None and other.recv("controller") is None  # no echo, no cross-talk
     link.shutdown()  # a second shutdown is harmless
