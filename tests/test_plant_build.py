@@ -99,3 +99,13 @@ def test_cli_prints_path_last_and_errors_exit_2(monkeypatch: pytest.MonkeyPatch,
     assert main(["build-fmu", "--force"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: no C compiler found")
+
+
+def test_simulate_command_prints_final_state(capsys: pytest.CaptureFixture, fmu_path: Path) -> None:
+    from hil.cli import main
+
+    assert main(["simulate", "--fmu", str(fmu_path), "--phi0", "0.3", "--duration", "0.5"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[-1].startswith("final (cs, t = 0.5 s): x = ")
+    assert main(["simulate", "--fmu", str(fmu_path), "--duration", "-1"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --duration = -1.0 must be a finite number > 0"
