@@ -109,3 +109,19 @@ def test_simulate_command_prints_final_state(capsys: pytest.CaptureFixture, fmu_
     assert out[-1].startswith("final (cs, t = 0.5 s): x = ")
     assert main(["simulate", "--fmu", str(fmu_path), "--duration", "-1"]) == 2
     assert capsys.readouterr().err.strip() == "error: --duration = -1.0 must be a finite number > 0"
+
+
+def test_archive_sources_rebuild_on_their_own(fmu_path: Path, tmp_path: Path) -> None:
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu_path))
+    with zipfile.ZipFile(fmu_path) as zf:
+        zf.extractall(tmp_path)
+    (config,) = md.buildConfigurations  # from the SourceFiles elements
+    sources = [str(tmp_path / "sources" / f) for s in config.sourceFileSets for f in s.sourceFiles]
+    assert sorted(Path(s).name for s in sources) == ["cartpole.c", "fmi2_framework.c"]
+    include = Path(build._fmi_include_dir())
+    cc = shutil.which("cc") or pytest.skip("no C compiler")
+    subprocess.run([cc, *build.CFLAGS, "-I", str(include), *sources, "-o", str(tmp_path / "rebuilt.so"), "-lm"],
+                   check=True, capture_output=True)
+    assert (tmp_path / "rebuilt.so").stat().st_size > 0
