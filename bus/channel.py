@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from bus.timing import IFS_BITS, frame_bits
 from hil.errors import BusError, ConfigError
@@ -379,6 +380,22 @@ class Channel:
         return math.fsum(self.latencies) / len(self.latencies) if self.latencies else math.nan
 
 
+class _LockstepVirtualBus(VirtualBus):
+    """python-can's virtual bus, minus the per-receiver deep copy.
+
+    The channel model already builds a fresh Message for every receiver, so the copy that VirtualBus.send makes
+    (about half of the cost of a hop) protects nothing here; everything else (queues, recv, filters) is
+    python-can's own.
+    """
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        for bus_queue in self.channel:
+            if bus_queue is not self.queue:
+                msg.channel = self.channel_id
+                bus_queue.put_nowait(msg)
+
+
 class LockstepLink:
     """The channel model in front of one python-can ``virtual`` bus per node, for lockstep runs.
 
@@ -406,8 +423,8 @@ class LockstepLink:
         self._buses: dict[str, can.BusABC] = {}
         try:
             for node in NODES:
-                self._buses[node] = can.Bus(interface="virtual", channel=channel_name,
-                                            receive_own_messages=False, preserve_timestamps=True)
+                self._buses[node] = _LockstepVirtualBus(channel=channel_name, receive_own_messages=False,
+                                                        preserve_timestamps=True)
         except Exception:
             self.shutdown()
             raise

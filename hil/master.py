@@ -39,7 +39,7 @@ class RunResult:
 class Rig:
     """Plant FMU, I/O board, CAN link and firmware of one scenario, wired together."""
 
-    def __init__(self, scenario: Scenario, *, fmu_path: Path | None = None) -> None:
+    def __init__(self, scenario: Scenario, *, fmu_path: Path | None = None, log: Any = None) -> None:
         from bus.channel import ChannelConfig, LockstepLink
         from bus.codec import CodecConfig
         from controller.firmware import Firmware
@@ -67,7 +67,7 @@ class Rig:
                 bitrate=sc["bus.bitrate"], latency_s=sc["bus.latency_s"], jitter_s=sc["bus.jitter_s"],
                 drop_rate=sc["bus.drop_rate"], burst_drop_rate=sc["bus.burst_drop_rate"],
                 burst_length=sc["bus.burst_length"], bit_error_rate=sc["bus.bit_error_rate"],
-                payload_fault_rate=sc["bus.payload_fault_rate"], seed=sc["run.seed"]))
+                payload_fault_rate=sc["bus.payload_fault_rate"], seed=sc["run.seed"]), log=log)
         except BaseException:
             self.plant.close()
             raise
@@ -94,8 +94,13 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
         out_dir.mkdir(parents=True, exist_ok=True)
         scenario.save(out_dir / "scenario.toml")
     wall0 = time.perf_counter()
-    rig = Rig(scenario, fmu_path=fmu_path)
     log = outputs.open_can_log(scenario, out_dir) if (out_dir is not None and record) else None
+    try:
+        rig = Rig(scenario, fmu_path=fmu_path, log=log)
+    except BaseException:
+        if log is not None:
+            log.stop()
+        raise
     buffers = RunBuffers()
     loop = _Loop(rig, buffers, log, progress=progress)
     interrupted = False
@@ -173,7 +178,7 @@ class _Loop:
         c_sent, c_del, c_drop, c_rej = col["sent"], col["delivered"], col["dropped"], col["rejected"]
         f_t, f_lat = buf.frame_t, buf.frame_latency
         channel = link.channel
-        log = self.log
+        has_stop = sc["plant.track_limit"] > 0.0
         lateness = self.lateness
         bar = _progress_bar(t_end) if self.progress else None
 
@@ -183,7 +188,8 @@ class _Loop:
         d = d_set = u = 0.0
         plant.set_inputs(0.0, 0.0)
         wall0 = time.perf_counter()
-        epoch0 = time.time()
+        if self.log is not None and realtime:
+            self.log.offset = time.time()  # real-time logs carry wall-clock timestamps
         next_bar = 0.0
         while True:
             t_deliver = link.next_event_time()
@@ -193,26 +199,22 @@ class _Loop:
                 break
             if realtime:
                 _wait_until(wall0 + t, spin_s)
-            if t > plant.time:
-                plant.do_step(t - plant.time)
             rig.now = t
             self.sim_time = t
             if t_deliver <= t:
                 for dl in link.advance(t):
-                    msg = dl.message
                     self.delivered += 1
                     f_t.append(t)
                     f_lat.append(dl.latency)
-                    if realtime:
-                        msg.timestamp = epoch0 + t
-                    if log is not None:
-                        log.on_message_received(msg)
-                # each node reads its bus, as its receive interrupt would
-                while (msg := link.recv("plant")) is not None:
-                    if msg.arbitration_id == force_id:
-                        io.on_force_frame(bytes(msg.data), t)
-                while (msg := link.recv("controller")) is not None:
-                    fw.receive(msg.arbitration_id, bytes(msg.data))
+                    # the receiving node's bus hands the frame over (FIFO: it is the one just delivered)
+                    msg = link.recv(dl.receiver)
+                    if dl.receiver == "plant":
+                        if msg.arbitration_id == force_id:
+                            if t > plant.time:
+                                plant.do_step(t - plant.time)
+                            io.on_force_frame(bytes(msg.data), t)
+                    else:
+                        fw.receive(msg.arbitration_id, bytes(msg.data), t)
             if t_watch <= t:
                 io.check_watchdog(t)
             if t_dist <= t:
@@ -220,11 +222,16 @@ class _Loop:
                 k_d += 1
                 t_dist = k_d * d_step if k_d < len(d_samples) else INF
             if io.u_applied != u or d != d_set:
+                if t > plant.time:
+                    plant.do_step(t - plant.time)
                 u, d_set = io.u_applied, d
                 plant.set_inputs(u, d)
+            if t_sensor <= t or t_ctrl <= t:
+                if t > plant.time:
+                    plant.do_step(t - plant.time)
             if t_sensor <= t:
                 x, _, phi, _ = plant.read()
-                data = io.sample(x, phi, bool(getattr(plant, "at_stop", False)))
+                data = io.sample(x, phi, plant.at_stop if has_stop else False)
                 link.send("plant", t, can.Message(arbitration_id=enc_id, data=data, is_extended_id=False,
                                                   timestamp=t))
                 self.sent += 1

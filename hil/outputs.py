@@ -15,11 +15,29 @@ STABLE_PHI_RAD = 0.05         # |phi| bound over the final window for "stabilize
 FINAL_WINDOW_S = 1.0
 
 
+class _TimedLog:
+    """The CAN log of a run: simulation-time timestamps, shifted by ``offset`` (the epoch) in real time."""
+
+    node = "controller"  # the log is the controller's view of the bus (bus.canlog)
+
+    def __init__(self, writer: Any) -> None:
+        self.writer = writer
+        self.offset = 0.0
+
+    def on_message_received(self, msg: Any) -> None:
+        if self.offset:
+            msg.timestamp += self.offset
+        self.writer.on_message_received(msg)
+
+    def stop(self) -> None:
+        self.writer.stop()
+
+
 def open_can_log(sc: Scenario, out_dir: Path) -> Any:
     from bus.canlog import CanLogWriter
 
     fmt = sc["bus.log_format"]
-    return None if fmt == "none" else CanLogWriter(Path(out_dir) / f"can.{fmt}")
+    return None if fmt == "none" else _TimedLog(CanLogWriter(Path(out_dir) / f"can.{fmt}"))
 
 
 def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str, Any], *,

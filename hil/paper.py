@@ -26,8 +26,14 @@ FULL = {"duration_s": 10.0,
 QUICK = {"duration_s": 6.0,
          "bus.latency_s": tuple([50e-6] + [k * 20e-3 for k in range(1, 6)]),
          "sensor.encoder_cpr": (4096, 256, 16, 4)}
-# Conditions 1 and 2 must agree this closely (see the report's section on agreement for the reasoning).
-AGREEMENT_TOL = {"phi_rad": 5e-3, "x_m": 5e-3, "cell_rel": 0.05}
+# Conditions 1 and 2 must agree this closely. Table 2 runs have the same controller structure in both (exact
+# states in 1, backward differences at 10 kHz of a 2^20-count encoder in 2): the effective loop delay of the
+# rig is about 1e-4 s against closed-loop time constants of 0.3 s and more, so trajectories agree to about
+# 1e-3 of their size and figures of merit to 1-2% (settling times are threshold crossings, the most
+# sensitive). With an observer the firmware also estimates x_dot (a second HOICD on the cart encoder) where
+# the paper's model uses the exact x_dot: only the observers' start-up peak, which comes before that
+# estimate matters, is compared there; the rest is reported.
+AGREEMENT_TOL = {"phi_rad": 2e-3, "x_m": 2e-3, "cell_rel": 0.02, "observer_peak_rel": 0.05}
 
 
 def _paper_g98(case: runs.Case, duration_s: float) -> tuple[str, dict]:
@@ -80,30 +86,36 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], workers: int, progress: b
         bar.close()
 
 
-def _agreement(metrics: dict, traces: dict, tables: dict) -> dict[str, Any]:
-    """Condition 1 against condition 2: trajectories on the reference grid and every comparable table cell."""
+def _agreement(metrics: dict, traces: dict) -> dict[str, Any]:
+    """Condition 1 against condition 2: trajectories on the reference grid and the figures of merit."""
     agr: dict[str, Any] = {"runs": {}, "tolerances": AGREEMENT_TOL}
-    ok = True
     for exp, cases in traces["paper"].items():
         for case, ref in cases.items():
             rig = traces["ideal_rig"][exp][case]
             dphi = float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig["phi"]) - ref["phi"])))
             dx = float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig["x"]) - ref["x"])))
-            worst, worst_name = 0.0, "none"
+            rel = {}
             for key, a in metrics["paper"][exp][case].items():
                 b = metrics["ideal_rig"][exp][case].get(key)
-                if key in ("min_error", "final_abs_phi_rad", "stabilized") or a is None or b is None or a == 0:
-                    continue
-                rel = abs(float(b) - float(a)) / abs(float(a))
-                if rel > worst:
-                    worst, worst_name = rel, key
-            within = dphi <= AGREEMENT_TOL["phi_rad"] and dx <= AGREEMENT_TOL["x_m"] and \
-                worst <= AGREEMENT_TOL["cell_rel"]
-            ok &= within
-            agr["runs"][f"{exp}/{case}"] = {"max_abs_phi_rad": dphi, "max_abs_x_m": dx, "max_rel_cell": worst,
-                                             "worst_cell": worst_name, "within": within}
-    agr["agree"] = bool(ok)
+                if key not in _GRID_KEYS and isinstance(a, float) and isinstance(b, float) and a != 0:
+                    rel[key] = abs(b - a) / abs(a)
+            worst = max(rel, key=rel.get) if rel else None
+            if exp == "controllers":
+                within = dphi <= AGREEMENT_TOL["phi_rad"] and dx <= AGREEMENT_TOL["x_m"] and \
+                    (worst is None or rel[worst] <= AGREEMENT_TOL["cell_rel"])
+            else:
+                within = rel.get("max_error", math.inf) <= AGREEMENT_TOL["observer_peak_rel"]
+            agr["runs"][f"{exp}/{case}"] = {"max_abs_phi_rad": dphi, "max_abs_x_m": dx,
+                                             "max_rel_cell": rel.get(worst) if worst else None,
+                                             "worst_cell": worst, "rel_max_error": rel.get("max_error"),
+                                             "compared": "all" if exp == "controllers" else "max_error",
+                                             "within": within}
+    agr["agree"] = all(r["within"] for r in agr["runs"].values())
     return agr
+
+
+# Figures that depend on the sample grid or on the last sample rather than on the system.
+_GRID_KEYS = ("min_error", "final_abs_phi_rad")
 
 
 def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress: bool = True) -> dict[str, Any]:
@@ -150,7 +162,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
               "table3": {c: table3(metrics[c]) for c in runs.CONDITIONS}}
     results: dict[str, Any] = {
         "metrics": metrics, "tables": tables, "claims": evaluate(metrics), "sweeps": sweeps,
-        "agreement": _agreement(metrics, traces, tables),
+        "agreement": _agreement(metrics, traces),
     }
     results["extras"] = paper_explain.explain(metrics, extra_metrics, cached_design())
     results["realistic_text"] = paper_explain.realistic_changes(results)

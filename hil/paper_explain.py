@@ -128,7 +128,8 @@ def realistic_changes(results: Mapping[str, Any]) -> list[str]:
         a, b = m1["controllers"][law], m3["controllers"][law]
         lines.append(f"- {law}: settling x {_f(a['settling_time_x_s'])} -> {_f(b['settling_time_x_s'])} s, "
                      f"phi {_f(a['settling_time_phi_s'])} -> {_f(b['settling_time_phi_s'])} s, cart overshoot "
-                     f"{_f(a['overshoot_x_m'])} -> {_f(b['overshoot_x_m'])} m, stabilised: {b['stabilized']} "
+                     f"{_f(a['overshoot_x_m'])} -> {_f(b['overshoot_x_m'])} m, peak |u| {_f(a['peak_abs_u_n'], 3)} -> "
+                     f"{_f(b['peak_abs_u_n'], 3)} N, stabilised: {b['stabilized']} "
                      f"(final |phi| {_f(b['final_abs_phi_rad'], 3)} rad).")
     for exp in ("observers", "observers_disturbed"):
         for obs in ("hoicd", "eso"):
@@ -136,13 +137,15 @@ def realistic_changes(results: Mapping[str, Any]) -> list[str]:
             change = rel_diff(b.get("rms_error"), a.get("rms_error"))
             lines.append(f"- {obs} ({exp}): RMS error {_f(a.get('rms_error'))} -> {_f(b.get('rms_error'))} "
                          f"({'n/a' if change is None else f'{100 * change:+.0f}%'}), max error "
-                         f"{_f(a.get('max_error'))} -> {_f(b.get('max_error'))}, response "
+                         f"{_f(a.get('max_error'))} -> {_f(b.get('max_error'))}, peak |u| "
+                         f"{_f(a['peak_abs_u_n'], 3)} -> {_f(b['peak_abs_u_n'], 3)} N, response "
                          f"{_f(a.get('response_s'))} -> {_f(b.get('response_s'))} s.")
     q = 2 * math.pi / 4096
     lines += ["", f"At 4096 counts/rev the angle quantum is {q:.2e} rad; an observer differentiates it, so its "
               "estimate carries quantisation noise of about q / (observer time constant), which the RMS error "
               "shows as a floor the continuous-time model does not have; at 1 kHz the firmware also runs the "
-              "observers in discrete time and the control is held for a period plus the bus delay.", ""]
+              "observers in discrete time, the control is held for a period plus the bus delay, and the motor driver "
+              "limits the force to 100 N, which the observer runs (started at zero) exceed at start-up.", ""]
     changed = [c for c in results["claims"] if c["verdicts"]["paper"] != c["verdicts"]["realistic_rig"]]
     if changed:
         lines.append("Claims whose verdict changes from condition 1 to condition 3: " + "; ".join(

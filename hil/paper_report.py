@@ -91,15 +91,24 @@ def _sweep_lines(sweeps: Mapping[str, Any]) -> list[str]:
 
 
 def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
-    lines = ["| run | max abs diff phi (rad) | max abs diff x (m) | largest relative cell difference |",
-             "|---|---|---|---|"]
+    lines = ["| run | max abs diff phi (rad) | max abs diff x (m) | largest relative difference of a figure | "
+             "max error difference | compared | within |", "|---|---|---|---|---|---|---|"]
     for name, a in agr["runs"].items():
         lines.append(f"| {name} | {_num(a['max_abs_phi_rad'])} | {_num(a['max_abs_x_m'])} | "
-                     f"{_pct(a['max_rel_cell'])} ({a['worst_cell']}) |")
+                     f"{_pct(a['max_rel_cell'])} ({a['worst_cell']}) | {_pct(a['rel_max_error'])} | "
+                     f"{a['compared']} | {a['within']} |")
     tol = agr["tolerances"]
-    lines += ["", f"Tolerances: trajectories within {tol['phi_rad']:g} rad and {tol['x_m']:g} m, table cells "
-                  f"within {100 * tol['cell_rel']:g}% (minimum-error rows excluded, see below): "
-                  f"**{'agree' if agr['agree'] else 'DISAGREE'}**."]
+    lines += ["", f"Tolerances: Table 2 runs (the same controller structure in both conditions) within "
+                  f"{tol['phi_rad']:g} rad and {tol['x_m']:g} m along the trajectory and {100 * tol['cell_rel']:g}% "
+                  "on every figure of merit (minimum errors excluded, see below): the rig's effective loop delay "
+                  "at 10 kHz is about 1e-4 s against closed-loop time constants of 0.3 s and more, and a "
+                  "settling time, a threshold crossing, is the most sensitive figure. Runs with an observer: the "
+                  "firmware must also estimate x_dot from the cart encoder (a second HOICD, started at zero like "
+                  "the first), where the paper's model uses the exact x_dot; its lag during the first 0.1 s (when "
+                  "the cart accelerates at tens of m/s^2) changes the force and so the trajectory. There only the "
+                  f"observers' start-up peak, which comes first, is required to agree within "
+                  f"{100 * tol['observer_peak_rel']:g}%; the other differences are the cost of estimating x_dot, "
+                  f"not an error of the rig. Verdict: **{'agree' if agr['agree'] else 'DISAGREE'}**."]
     return lines
 
 

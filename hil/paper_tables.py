@@ -101,6 +101,7 @@ def case_metrics(trace: Mapping[str, np.ndarray]) -> dict[str, float | bool | No
         "overshoot_x_m": overshoot(x),
         "undershoot_phi_rad": undershoot(phi),
         "final_abs_phi_rad": float(abs(phi[-1])),
+        "peak_abs_u_n": float(np.max(np.abs(trace["u"]))),
     }
     hat = trace.get("phi_dot_hat")
     if hat is not None and np.all(np.isfinite(hat)) and np.any(hat != trace["phi_dot"]):

@@ -6,7 +6,6 @@ metrics and the resolved scenario are written beside the recording; the CAN log 
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 from pathlib import Path
@@ -38,12 +37,10 @@ class RunBuffers:
 
 def write_trace(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
     """trace.csv: the fixed columns, full precision (repr of floats), so equal runs give equal bytes."""
-    cols = [arrays[name] for name in TRACE_COLUMNS]
+    cols = [arrays[name].tolist() for name in TRACE_COLUMNS]
     with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(TRACE_COLUMNS)
-        for row in zip(*(c.tolist() for c in cols)):
-            w.writerow([repr(v) for v in row])
+        f.write(",".join(TRACE_COLUMNS) + "\n")
+        f.writelines(",".join(map(repr, row)) + "\n" for row in zip(*cols))
 
 
 def read_trace(path: Path) -> dict[str, np.ndarray]:
