@@ -9,13 +9,17 @@ controller.
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import can
+import numpy as np
 
 from hil.errors import CartpoleError
 from hil.recorder import RunBuffers
@@ -32,6 +36,7 @@ class RunResult:
     metrics: dict[str, Any]
     trace: dict[str, Any]
     out_dir: Path | None
+    inputs: dict[str, Any] = field(default_factory=dict)  # t, u, d: every change of the FMU inputs
     interrupted: bool = False
     files: list[Path] = field(default_factory=list)
 
@@ -116,9 +121,14 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     wall = time.perf_counter() - wall0
     arrays = buffers.arrays()
     metrics = outputs.compute_metrics(scenario, arrays, rig_stats, wall_time_s=wall, interrupted=interrupted)
-    files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record) \
-        if out_dir is not None else []
-    return RunResult(metrics=metrics, trace=arrays, out_dir=out_dir, interrupted=interrupted, files=files)
+    with _sigint_deferred() as late_interrupt:  # a second Ctrl-C must not leave half-written files
+        files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record) \
+            if out_dir is not None else []
+    interrupted = interrupted or late_interrupt[0]
+    inputs = {"t": np.asarray(buffers.input_t), "u": np.asarray(buffers.input_u),
+              "d": np.asarray(buffers.input_d)}
+    return RunResult(metrics=metrics, trace=arrays, out_dir=out_dir, interrupted=interrupted, files=files,
+                     inputs=inputs)
 
 
 class _Loop:
@@ -177,6 +187,7 @@ class _Loop:
         c_xm, c_xdh, c_d, c_st = col["x_meas"], col["x_dot_hat"], col["d"], col["state"]
         c_sent, c_del, c_drop, c_rej = col["sent"], col["delivered"], col["dropped"], col["rejected"]
         f_t, f_lat = buf.frame_t, buf.frame_latency
+        in_t, in_u, in_d = buf.input_t, buf.input_u, buf.input_d
         channel = link.channel
         has_stop = sc["plant.track_limit"] > 0.0
         lateness = self.lateness
@@ -187,6 +198,7 @@ class _Loop:
         t_dist = 0.0 if d_samples else INF
         d = d_set = u = 0.0
         plant.set_inputs(0.0, 0.0)
+        in_t.append(0.0); in_u.append(0.0); in_d.append(0.0)
         wall0 = time.perf_counter()
         if self.log is not None and realtime:
             self.log.offset = time.time()  # real-time logs carry wall-clock timestamps
@@ -226,6 +238,7 @@ class _Loop:
                     plant.do_step(t - plant.time)
                 u, d_set = io.u_applied, d
                 plant.set_inputs(u, d)
+                in_t.append(t); in_u.append(u); in_d.append(d)
             if t_sensor <= t or t_ctrl <= t:
                 if t > plant.time:
                     plant.do_step(t - plant.time)
@@ -259,6 +272,20 @@ class _Loop:
         if bar is not None:
             bar.update(max(0.0, t_end - bar.n))
             bar.close()
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[list[bool]]:
+    """Hold SIGINT while files are written; yields a flag that says whether one came."""
+    got = [False]
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: got.__setitem__(0, True))
+    try:
+        yield got
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _wait_until(deadline: float, spin_s: float) -> None:

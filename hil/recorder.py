@@ -25,7 +25,9 @@ class RunBuffers:
         self.columns: dict[str, list[float]] = {name: [] for name in TRACE_COLUMNS + EXTRA_COLUMNS}
         self.frame_t: list[float] = []
         self.frame_latency: list[float] = []
-        self.frame_id: list[int] = []
+        self.input_t: list[float] = []  # every change of the FMU inputs (applied force, disturbance)
+        self.input_u: list[float] = []
+        self.input_d: list[float] = []
 
     def arrays(self) -> dict[str, np.ndarray]:
         n = min(len(v) for v in self.columns.values())  # a row interrupted half-way is left out
