@@ -95,9 +95,9 @@ def _agreement(metrics: dict, traces: dict) -> dict[str, Any]:
             dphi = float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig["phi"]) - ref["phi"])))
             dx = float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig["x"]) - ref["x"])))
             rel = {}
-            for key, a in metrics["paper"][exp][case].items():
-                b = metrics["ideal_rig"][exp][case].get(key)
-                if key not in _GRID_KEYS and isinstance(a, float) and isinstance(b, float) and a != 0:
+            for key in _COMPARED:
+                a, b = metrics["paper"][exp][case].get(key), metrics["ideal_rig"][exp][case].get(key)
+                if isinstance(a, float) and isinstance(b, float) and a != 0:
                     rel[key] = abs(b - a) / abs(a)
             worst = max(rel, key=rel.get) if rel else None
             if exp == "controllers":
@@ -114,8 +114,11 @@ def _agreement(metrics: dict, traces: dict) -> dict[str, Any]:
     return agr
 
 
-# Figures that depend on the sample grid or on the last sample rather than on the system.
-_GRID_KEYS = ("min_error", "final_abs_phi_rad")
+# The figures of Tables 2 and 3 (and the 5% settling times). Not compared: the minimum error and the final
+# |phi|, which depend on the sample grid and the last sample, and the peak force, which is the first tick's
+# (the rig applies no force until its first controller tick).
+_COMPARED = ("settling_time_x_s", "settling_time_phi_s", "settling_time_x_5pct_s", "settling_time_phi_5pct_s",
+             "overshoot_x_m", "undershoot_phi_rad", "rms_error", "max_error", "response_s")
 
 
 def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress: bool = True) -> dict[str, Any]:

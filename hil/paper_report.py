@@ -100,7 +100,7 @@ def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
     tol = agr["tolerances"]
     lines += ["", f"Tolerances: Table 2 runs (the same controller structure in both conditions) within "
                   f"{tol['phi_rad']:g} rad and {tol['x_m']:g} m along the trajectory and {100 * tol['cell_rel']:g}% "
-                  "on every figure of merit (minimum errors excluded, see below): the rig's effective loop delay "
+                  "on every figure of Tables 2 and 3 (minimum errors excluded, see below): the rig's effective loop delay "
                   "at 10 kHz is about 1e-4 s against closed-loop time constants of 0.3 s and more, and a "
                   "settling time, a threshold crossing, is the most sensitive figure. Runs with an observer: the "
                   "firmware must also estimate x_dot from the cart encoder (a second HOICD, started at zero like "

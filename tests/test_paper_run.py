@@ -8,9 +8,6 @@ import pytest
 from hil.paper_runs import CONDITIONS
 from hil.paper_tables import TABLE2_COLUMNS, TABLE2_GROUPS, TABLE2_ROWS, TABLE3_COLUMNS, TABLE3_ROWS
 
-# Rows whose value depends on the sample grid rather than on the system (see the report): never compared.
-GRID_ROWS = ("The minimum error (high-order)", "The minimum error (extended)")
-
 
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
@@ -53,28 +50,27 @@ def test_paper_json_has_every_cell_of_tables_2_and_3_for_the_three_conditions(re
 
 
 def test_conditions_1_and_2_agree(reproduced):
-    """The ideal rig samples at 10 kHz with a 50 us controller phase and holds the force for 100 us: an
-    effective loop delay of about 1e-4 s against closed-loop time constants of 0.3 s and more, and observers
-    discretised exactly (first-order hold), so trajectories should agree to about 1e-3 of their size (phi0 =
-    0.35 rad, x up to 0.9 m), and figures of merit to a few percent: a settling time is a threshold crossing,
-    which moves by (signal difference) / (slope) and is the most sensitive figure."""
-    _, results, doc = reproduced
-    assert doc["agreement_paper_vs_ideal_rig"]["agree"] is True
+    """Table 2 runs have the same controller structure in both conditions; the ideal rig's loop delay (about
+    1e-4 s: 10 kHz sampling, 50 us controller phase, force held 100 us) against closed-loop time constants of
+    0.3 s and more gives trajectory differences of about 1e-3 of their size, so 2% on each cell (a settling
+    time is a threshold crossing: the most sensitive). With an observer, the firmware also estimates x_dot
+    (the paper's model has it exact), so only the start-up peak error is compared: 5%."""
+    _, _, doc = reproduced
+    agreement = doc["agreement_paper_vs_ideal_rig"]
+    assert agreement["agree"] is True
     p, i = doc["table2"]["conditions"]["paper"], doc["table2"]["conditions"]["ideal_rig"]
     for row in TABLE2_ROWS:
         for group in TABLE2_GROUPS:
             for col in TABLE2_COLUMNS:
                 a, b = p[row][group][col]["ours"], i[row][group][col]["ours"]
-                assert b == pytest.approx(a, rel=0.05, abs=0.02), (row, group, col)
+                assert b == pytest.approx(a, rel=0.02), (row, group, col)
     p, i = doc["table3"]["conditions"]["paper"], doc["table3"]["conditions"]["ideal_rig"]
-    for row in TABLE3_ROWS:
-        if row in GRID_ROWS:
-            continue
+    for row in ("The maximum error (high-order)", "The maximum error (extended)"):
         for col in TABLE3_COLUMNS:
-            a, b = p[row][col]["ours"], i[row][col]["ours"]
-            assert b == pytest.approx(a, rel=0.05, abs=0.01), (row, col)
-    for run in doc["agreement_paper_vs_ideal_rig"]["runs"].values():
-        assert run["max_abs_phi_rad"] <= 5e-3 and run["max_abs_x_m"] <= 5e-3
+            assert i[row][col]["ours"] == pytest.approx(p[row][col]["ours"], rel=0.05), (row, col)
+    for name, run in agreement["runs"].items():
+        if name.startswith("controllers/"):
+            assert run["max_abs_phi_rad"] <= 2e-3 and run["max_abs_x_m"] <= 2e-3, name
 
 
 def test_claims_in_json_are_computed_from_the_metrics(reproduced):
