@@ -32,7 +32,7 @@ class IoBoard:
         self.watchdog_s = float(watchdog_s)
         self.u_cmd = 0.0          # last valid command as received
         self.u_applied = 0.0      # what the driver puts on the FMU input u
-        self._last_valid_t = -math.inf
+        self.trip_at = math.inf   # when the watchdog zeroes the force unless a valid command comes first
         self.watchdog_trips = 0
         self.frames_rejected = 0
         self.frames_accepted = 0
@@ -52,21 +52,18 @@ class IoBoard:
             self.frames_rejected += 1
             return status
         self.frames_accepted += 1
-        self._last_valid_t = t
         self.u_cmd = self._rx.force if self._rx.mode == MODE_RUN else 0.0
         self.u_applied = self._dac(self.u_cmd)
+        self.trip_at = t + self.watchdog_s if self.u_applied != 0.0 else math.inf
         return status
 
     def check_watchdog(self, t: float) -> float:
         """The driver's watchdog at time t; returns the force to apply from t on."""
-        if self.u_applied != 0.0 and t - self._last_valid_t > self.watchdog_s:
+        if t >= self.trip_at:
             self.u_applied = 0.0
+            self.trip_at = math.inf
             self.watchdog_trips += 1
         return self.u_applied
-
-    def deadline(self) -> float:
-        """Time at which the watchdog trips if no valid command arrives (inf when nothing to trip)."""
-        return self._last_valid_t + self.watchdog_s if self.u_applied != 0.0 else math.inf
 
     def _dac(self, u: float) -> float:
         if not math.isfinite(u):

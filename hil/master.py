@@ -181,11 +181,7 @@ class _Loop:
         else:
             d_step, d_samples = INF, [0.0]
         enc_id, force_id = io.encoder_id, io.force_id
-        col = buf.columns
-        c_t, c_x, c_xd, c_p, c_pd = col["t"], col["x"], col["x_dot"], col["phi"], col["phi_dot"]
-        c_pm, c_pdh, c_uc, c_ua = col["phi_meas"], col["phi_dot_hat"], col["u_cmd"], col["u_applied"]
-        c_xm, c_xdh, c_d, c_st = col["x_meas"], col["x_dot_hat"], col["d"], col["state"]
-        c_sent, c_del, c_drop, c_rej = col["sent"], col["delivered"], col["dropped"], col["rejected"]
+        row = buf.rows.append  # one tuple per tick in recorder.ROW_COLUMNS order
         f_t, f_lat = buf.frame_t, buf.frame_latency
         in_t, in_u, in_d = buf.input_t, buf.input_u, buf.input_d
         channel = link.channel
@@ -205,7 +201,7 @@ class _Loop:
         next_bar = 0.0
         while True:
             t_deliver = link.next_event_time()
-            t_watch = io.deadline()
+            t_watch = io.trip_at
             t = min(t_sensor, t_ctrl, t_deliver, t_watch, t_dist)
             if t > t_end + 1e-12:
                 break
@@ -258,12 +254,9 @@ class _Loop:
                                                            is_extended_id=False, timestamp=t))
                     self.sent += 1
                 x, x_dot, phi, phi_dot = plant.read()
-                c_t.append(t); c_x.append(x); c_xd.append(x_dot); c_p.append(phi); c_pd.append(phi_dot)
-                c_pm.append(fw.phi_meas); c_pdh.append(fw.phi_dot_hat); c_uc.append(fw.u_cmd)
-                c_ua.append(io.u_applied); c_xm.append(fw.x_meas); c_xdh.append(fw.x_dot_hat)
-                c_d.append(d); c_st.append(fw.state)
-                c_sent.append(self.sent); c_del.append(self.delivered)
-                c_drop.append(channel.frames_dropped); c_rej.append(fw.frames_rejected + io.frames_rejected)
+                row((t, x, x_dot, phi, phi_dot, fw.phi_meas, fw.phi_dot_hat, fw.u_cmd, io.u_applied,
+                     fw.x_meas, fw.x_dot_hat, d, fw.state, self.sent, self.delivered, channel.frames_dropped,
+                     fw.frames_rejected + io.frames_rejected))
                 k_c += 1
                 t_ctrl = phase + k_c * tc
                 if bar is not None and t >= next_bar:

@@ -23,7 +23,7 @@ LAWS = tuple(TABLE2_COLUMNS.values())
 FULL = {"duration_s": 10.0,
         "bus.latency_s": tuple([50e-6] + [k * 1e-3 for k in range(1, 201)]),
         "sensor.encoder_cpr": tuple(2 ** k for k in range(12, 1, -1))}
-QUICK = {"duration_s": 6.0,
+QUICK = {"duration_s": 7.0,
          "bus.latency_s": tuple([50e-6] + [k * 20e-3 for k in range(1, 6)]),
          "sensor.encoder_cpr": (4096, 256, 16, 4)}
 # Conditions 1 and 2 must agree this closely. Table 2 runs have the same controller structure in both (exact

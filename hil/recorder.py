@@ -16,13 +16,14 @@ import numpy as np
 TRACE_COLUMNS = ("t", "x", "x_dot", "phi", "phi_dot", "phi_meas", "phi_dot_hat", "u_cmd", "u_applied")
 # Extra per-tick series kept for the recording (not in trace.csv's fixed column set).
 EXTRA_COLUMNS = ("x_meas", "x_dot_hat", "d", "state", "sent", "delivered", "dropped", "rejected")
+ROW_COLUMNS = TRACE_COLUMNS + EXTRA_COLUMNS
 
 
 class RunBuffers:
     """Column buffers of one run: one row per controller tick, plus one row per delivered frame."""
 
     def __init__(self) -> None:
-        self.columns: dict[str, list[float]] = {name: [] for name in TRACE_COLUMNS + EXTRA_COLUMNS}
+        self.rows: list[tuple[float, ...]] = []  # one tuple per tick, in ROW_COLUMNS order
         self.frame_t: list[float] = []
         self.frame_latency: list[float] = []
         self.input_t: list[float] = []  # every change of the FMU inputs (applied force, disturbance)
@@ -30,11 +31,11 @@ class RunBuffers:
         self.input_d: list[float] = []
 
     def arrays(self) -> dict[str, np.ndarray]:
-        n = min(len(v) for v in self.columns.values())  # a row interrupted half-way is left out
-        return {k: np.asarray(v[:n], dtype=float) for k, v in self.columns.items()}
+        table = np.asarray(self.rows, dtype=float).reshape(-1, len(ROW_COLUMNS))
+        return {name: table[:, i].copy() for i, name in enumerate(ROW_COLUMNS)}
 
     def __len__(self) -> int:
-        return len(self.columns["t"])
+        return len(self.rows)
 
 
 def write_trace(path: Path, arrays: Mapping[str, np.ndarray]) -> None:

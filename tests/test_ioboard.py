@@ -1,0 +1,66 @@
+"""The plant-side I/O board: encoder frames, force DAC, motor driver watchdog; and the watchdog in a run."""
+import math
+
+import pytest
+
+from bus.codec import MODE_RUN, MODE_SAFE, RX_BAD_CRC, RX_OK, CodecConfig, EncoderRx, ForceTx, FrameLayout
+from hil.ioboard import IoBoard
+from hil.master import run_scenario
+from hil.scenario import load_scenario
+
+
+def _board(**kw):
+    args = dict(u_max=50.0, dac_lsb_n=0.05, watchdog_s=0.02)
+    args.update(kw)
+    return IoBoard(CodecConfig(), **args)
+
+
+def test_encoder_frame_carries_quantised_angle_and_position():
+    io = _board()
+    rx = EncoderRx(FrameLayout.load(CodecConfig()))
+    assert rx.unpack(io.sample(0.12345, 0.3)) == RX_OK
+    lsb = 2 * math.pi / 4096
+    assert abs(rx.phi - 0.3) <= lsb / 2 and rx.phi == pytest.approx(round(0.3 / lsb) * lsb)
+    assert abs(rx.x - 0.12345) <= 0.5e-4
+
+
+def test_force_is_saturated_rounded_to_the_dac_and_zero_in_safe_mode():
+    io, tx = _board(), ForceTx(FrameLayout.load(CodecConfig()))
+    assert io.on_force_frame(tx.pack(12.34, MODE_RUN), 0.0) == RX_OK
+    assert io.u_applied == pytest.approx(12.35)  # 0.05 N DAC steps
+    io.on_force_frame(tx.pack(80.0, MODE_RUN), 0.001)
+    assert io.u_applied == 50.0
+    io.on_force_frame(tx.pack(-80.0, MODE_RUN), 0.002)
+    assert io.u_applied == -50.0
+    io.on_force_frame(tx.pack(20.0, MODE_SAFE), 0.003)
+    assert io.u_applied == 0.0
+
+
+def test_bad_frames_are_rejected_and_leave_the_force_alone():
+    io, tx = _board(), ForceTx(FrameLayout.load(CodecConfig()))
+    io.on_force_frame(tx.pack(5.0), 0.0)
+    bad = bytearray(tx.pack(9.0))
+    bad[2] ^= 0x10
+    assert io.on_force_frame(bytes(bad), 0.001) == RX_BAD_CRC
+    assert io.u_applied == pytest.approx(5.0) and io.frames_rejected == 1
+
+
+def test_watchdog_zeroes_the_force_after_its_timeout():
+    io, tx = _board(), ForceTx(FrameLayout.load(CodecConfig()))
+    io.on_force_frame(tx.pack(5.0), 1.0)
+    assert io.trip_at == pytest.approx(1.02)
+    assert io.check_watchdog(1.019) == pytest.approx(5.0)
+    assert io.check_watchdog(1.02) == 0.0 and io.watchdog_trips == 1
+    assert io.trip_at == math.inf
+    io.on_force_frame(tx.pack(3.0), 1.05)  # a valid command re-arms the driver
+    assert io.u_applied == pytest.approx(3.0)
+
+
+def test_long_loss_bursts_trip_the_watchdog_and_the_firmware_safe_state(fmu_path):
+    sc = load_scenario(None, ["run.progress=false", "run.duration_s=3", "bus.burst_drop_rate=0.01",
+                              "bus.burst_length=60", "run.seed=3"])
+    r = run_scenario(sc, None, record=False, fmu_path=fmu_path)
+    m = r.metrics
+    assert m["frames_dropped"] >= 60
+    assert m["watchdog_trips"] >= 1 and m["firmware"]["timeouts"] >= 1
+    assert 2.0 in set(r.trace["state"].tolist())  # the firmware said SAFE
