@@ -203,6 +203,11 @@ class Channel:
         self.latencies: list[float] = []
         self.latency_max_s = 0.0
 
+    def attach_log(self, log: Any) -> None:
+        """Start feeding ``log`` (a python-can listener) the traffic, as the ``log`` argument does."""
+        self.log = log
+        self._log_node = getattr(log, "node", "controller")
+
     # -- submitting ------------------------------------------------------------------------------------------
     def submit(self, t: float, msg: can.Message, sender: str) -> None:
         """Queue ``msg`` for transmission by node ``sender`` at simulated time ``t`` (s)."""

@@ -16,9 +16,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--list", action="store_true", help="list the shipped example scenarios and every key")
     p.add_argument("--show", action="store_true", help="print the resolved scenario and exit")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.add_argument("--overwrite", action="store_true", help="allow --out to name a folder that holds a run")
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.errors import ConfigError
     from hil.scenario import SCHEMA, example_names, load_scenario
 
     if args.list:
@@ -34,6 +36,8 @@ def run(args: argparse.Namespace) -> int:
     from hil.master import run_scenario
 
     out = args.out or Path("logs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    if (out / "metrics.json").exists() and not args.overwrite:
+        raise ConfigError(f"--out {out} already holds a run (choose another folder or pass --overwrite)")
     result = run_scenario(scenario, out, progress=(not args.quiet) and scenario["run.progress"])
     if not args.quiet:
         print(summary(result.metrics))

@@ -44,35 +44,24 @@ class RunResult:
 class Rig:
     """Plant FMU, I/O board, CAN link and firmware of one scenario, wired together."""
 
-    def __init__(self, scenario: Scenario, *, fmu_path: Path | None = None, log: Any = None) -> None:
+    def __init__(self, scenario: Scenario, *, fmu_path: Path | None = None) -> None:
         from bus.channel import ChannelConfig, LockstepLink
-        from bus.codec import CodecConfig
-        from controller.firmware import Firmware
-        from hil.ioboard import IoBoard
-        from hil.wiring import gains_for, plant_params_and_start
+        from hil.wiring import make_firmware, make_ioboard, plant_params_and_start
         from plant_fmu.build import build_fmu
         from plant_fmu.wrapper import FmuPlant
 
         self.scenario = sc = scenario
-        self.codec = CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
-                                 force_lsb_n=sc["actuator.force_lsb_n"])
         params, start = plant_params_and_start(sc)
         self.plant = FmuPlant(fmu_path or build_fmu(), params=params, start=start)
         try:
-            self.io = IoBoard(self.codec, u_max=sc["actuator.u_max"], dac_lsb_n=sc["actuator.dac_lsb_n"],
-                              watchdog_s=sc["actuator.watchdog_s"])
-            self.gains = gains_for(sc)
+            self.io = make_ioboard(sc)
             self.now = 0.0
-            self.firmware = Firmware(
-                self.gains, law=sc["controller.law"], observer=sc["controller.observer"],
-                period_s=sc["controller.period_s"], codec=self.codec, u_max=sc["actuator.u_max"],
-                timeout_s=sc["controller.timeout_s"], rearm_frames=sc["controller.rearm_frames"],
-                clock=self._clock)
+            self.firmware = make_firmware(sc, self._clock)
             self.link = LockstepLink(ChannelConfig(
                 bitrate=sc["bus.bitrate"], latency_s=sc["bus.latency_s"], jitter_s=sc["bus.jitter_s"],
                 drop_rate=sc["bus.drop_rate"], burst_drop_rate=sc["bus.burst_drop_rate"],
                 burst_length=sc["bus.burst_length"], bit_error_rate=sc["bus.bit_error_rate"],
-                payload_fault_rate=sc["bus.payload_fault_rate"], seed=sc["run.seed"]), log=log)
+                payload_fault_rate=sc["bus.payload_fault_rate"], seed=sc["run.seed"]))
         except BaseException:
             self.plant.close()
             raise
@@ -81,7 +70,7 @@ class Rig:
         return self.now
 
     def close(self) -> None:
-        self.link.shutdown() if hasattr(self.link, "shutdown") else self.link.close()
+        self.link.shutdown()
         self.plant.close()
 
 
@@ -94,17 +83,20 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     """
     from hil import outputs
 
-    if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        scenario.save(out_dir / "scenario.toml")
     wall0 = time.perf_counter()
-    log = outputs.open_can_log(scenario, out_dir) if (out_dir is not None and record) else None
+    rig = Rig(scenario, fmu_path=fmu_path)  # everything that can refuse the scenario, before any file exists
+    log = None
     try:
-        rig = Rig(scenario, fmu_path=fmu_path, log=log)
+        if out_dir is not None:
+            out_dir = Path(out_dir)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            scenario.save(out_dir / "scenario.toml")
+            if record:
+                log = outputs.open_can_log(scenario, out_dir)
+                if log is not None:
+                    rig.link.channel.attach_log(log)
     except BaseException:
-        if log is not None:
-            log.stop()
+        rig.close()
         raise
     buffers = RunBuffers()
     loop = _Loop(rig, buffers, log, progress=progress)

@@ -59,16 +59,11 @@ def open_scenario_bus(sc: Scenario, default_channel: str = "cartpole-hil") -> ca
 def run_plant_node(sc: Scenario, bus: can.BusABC, *, duration_s: float | None = None,
                    stop: threading.Event | None = None, fmu_path: Path | None = None) -> NodeResult:
     """The plant side: FMU and I/O board, stepped at the sensor period on the wall clock."""
-    from bus.codec import CodecConfig
-    from hil.ioboard import IoBoard
-    from hil.wiring import plant_params_and_start
+    from hil.wiring import make_ioboard, plant_params_and_start
     from plant_fmu.build import build_fmu
     from plant_fmu.wrapper import FmuPlant
 
-    codec = CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
-                        force_lsb_n=sc["actuator.force_lsb_n"])
-    io = IoBoard(codec, u_max=sc["actuator.u_max"], dac_lsb_n=sc["actuator.dac_lsb_n"],
-                 watchdog_s=sc["actuator.watchdog_s"])
+    io = make_ioboard(sc)
     params, start = plant_params_and_start(sc)
     end = sc["run.duration_s"] if duration_s is None else duration_s
     res = NodeResult(columns={k: [] for k in ("t", "x", "x_dot", "phi", "phi_dot", "u_applied")})
@@ -103,17 +98,10 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, duration_s: float | None = 
 def run_controller_node(sc: Scenario, bus: can.BusABC, *, duration_s: float | None = None,
                         stop: threading.Event | None = None) -> NodeResult:
     """The controller side: the firmware ticked at its period on the wall clock."""
-    from bus.codec import CodecConfig
-    from controller.firmware import Firmware
-    from hil.wiring import gains_for
+    from hil.wiring import make_firmware
 
-    codec = CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
-                        force_lsb_n=sc["actuator.force_lsb_n"])
     t0 = time.perf_counter()
-    fw = Firmware(gains_for(sc), law=sc["controller.law"], observer=sc["controller.observer"],
-                  period_s=sc["controller.period_s"], codec=codec, u_max=sc["actuator.u_max"],
-                  timeout_s=sc["controller.timeout_s"], rearm_frames=sc["controller.rearm_frames"],
-                  clock=lambda: time.perf_counter() - t0)
+    fw = make_firmware(sc, lambda: time.perf_counter() - t0)
     end = sc["run.duration_s"] if duration_s is None else duration_s
     res = NodeResult(columns={k: [] for k in ("t", "phi_meas", "phi_dot_hat", "u_cmd", "state")})
     c = res.columns

@@ -20,6 +20,9 @@ from hil import paper_runs as runs
 from hil.paper_tables import TABLE2_COLUMNS, TABLE3_ROWS, case_metrics, table2, table3
 
 LAWS = tuple(TABLE2_COLUMNS.values())
+# Swept on the realistic rig: the Table 2 controllers (backward differences) and the integrated one with each
+# observer, since a differentiating estimator is what a coarse encoder hurts most.
+SWEPT = tuple((law, "none") for law in LAWS) + (("integrated", "hoicd"), ("integrated", "eso"))
 FULL = {"duration_s": 10.0,
         "bus.latency_s": tuple([50e-6] + [k * 1e-3 for k in range(1, 201)]),
         "sensor.encoder_cpr": tuple(2 ** k for k in range(12, 1, -1))}
@@ -34,6 +37,10 @@ QUICK = {"duration_s": 7.0,
 # the paper's model uses the exact x_dot: only the observers' start-up peak, which comes before that
 # estimate matters, is compared there; the rest is reported.
 AGREEMENT_TOL = {"phi_rad": 2e-3, "x_m": 2e-3, "cell_rel": 0.02, "observer_peak_rel": 0.05}
+
+
+def _sweep_name(law: str, observer: str) -> str:
+    return law if observer == "none" else f"{law}+{observer}"
 
 
 def _paper_g98(case: runs.Case, duration_s: float) -> tuple[str, dict]:
@@ -56,9 +63,9 @@ def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
     for cond in ("ideal_rig", "paper", "realistic_rig"):
         for cases in runs.EXPERIMENTS.values():
             tasks += [("case", runs.run_and_measure, (cond, case, d)) for case in cases]
-    for law in LAWS:
+    for law, observer in SWEPT:
         for key in ("bus.latency_s", "sensor.encoder_cpr"):
-            tasks.append(("sweep", runs.stability_limit, (law, key, settings[key], d)))
+            tasks.append(("sweep", runs.stability_limit, (law, key, settings[key], d, observer)))
     lqr = runs.EXPERIMENTS["controllers"][0]
     tasks.append(("extra", _paper_g98, (lqr, d)))
     tasks += [("extra", _paper_measured_init, (case, d)) for case in runs.EXPERIMENTS["observers"]]
@@ -149,7 +156,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
 
     metrics: dict[str, Any] = {c: {e: {} for e in runs.EXPERIMENTS} for c in runs.CONDITIONS}
     traces: dict[str, Any] = {c: {e: {} for e in runs.EXPERIMENTS} for c in runs.CONDITIONS}
-    sweeps: dict[str, dict[str, Any]] = {law: {} for law in LAWS}
+    sweeps: dict[str, dict[str, Any]] = {_sweep_name(law, obs): {} for law, obs in SWEPT}
     extra_metrics: dict[str, Any] = {}
     for kind, res in _execute(_tasks(settings), workers, progress):
         if kind == "case":
@@ -157,7 +164,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
             metrics[cond][case.experiment][case.name] = m
             traces[cond][case.experiment][case.name] = tr
         elif kind == "sweep":
-            sweeps[res["law"]][res["key"]] = res
+            sweeps[_sweep_name(res["law"], res["observer"])][res["key"]] = res
         else:
             extra_metrics[res[0]] = res[1]
 

@@ -80,7 +80,7 @@ def _claims_lines(claims: list[dict[str, Any]]) -> list[str]:
 
 
 def _sweep_lines(sweeps: Mapping[str, Any]) -> list[str]:
-    lines = ["| controller | largest bus latency that still stabilises | first failing | coarsest encoder "
+    lines = ["| controller (+ observer) | largest bus latency that still stabilises | first failing | coarsest encoder "
              "(counts/rev) that still stabilises | first failing |", "|---|---|---|---|---|"]
     for law, s in sweeps.items():
         lat, enc = s["bus.latency_s"], s["sensor.encoder_cpr"]
@@ -169,8 +169,8 @@ def render_report(results: Mapping[str, Any]) -> str:
         "",
         *results["realistic_text"],
         "",
-        "Stability limits on the realistic rig (everything else at its default; exact-state firmware with backward "
-        "differences; stabilised = over the last 2 s |phi| < 0.05 rad and |x| < 1 m). Latency is added to "
+        "Stability limits on the realistic rig (everything else at its default; without an observer the firmware "
+        "uses backward differences of the encoders, so a coarse encoder becomes a noisy velocity; stabilised = over the last 2 s |phi| < 0.05 rad and |x| < 1 m). Latency is added to "
         "every frame in each direction, so the loop delay grows by twice the value; bisection over a grid, "
         "assuming a single transition from stable to unstable:",
         "",

@@ -6,7 +6,7 @@ Conditions:
   states (observers integrated with the plant), as the paper's Simulink model.
 - ``ideal_rig``: the HIL rig with quantisation and delays made negligible (2^20 counts per revolution, 10 um cart
   encoder, 100 Mbit/s, no latency or jitter, sensor and firmware at 10 kHz, no DAC step, no force limit in
-  reach): it must agree with ``paper``, which shows the rig itself adds no error.
+  reach, 0.04 N force resolution): it must agree with ``paper``, which shows the rig itself adds no error.
 - ``realistic_rig``: the default scenario (4096 counts per revolution, 0.1 mm, 1 Mbit/s with 50 us latency and
   10 us jitter, 1 kHz firmware, 100 N force limit).
 
@@ -25,7 +25,9 @@ RIG_OVERRIDES: dict[str, dict[str, Any]] = {
     "ideal_rig": {
         "sensor.encoder_cpr": 2 ** 20, "sensor.cart_lsb_m": 1e-5, "sensor.period_s": 1e-4,
         "controller.period_s": 1e-4, "bus.bitrate": 100_000_000, "bus.latency_s": 0.0, "bus.jitter_s": 0.0,
-        "actuator.dac_lsb_n": 0.0, "actuator.u_max": 300.0,
+        # The ESO started at zero asks for about 1200 N at start-up: a force range beyond that, so that the
+        # ideal rig does not saturate where the paper's model has no limit (16-bit ForceCommand, 0.04 N).
+        "actuator.dac_lsb_n": 0.0, "actuator.force_lsb_n": 0.04, "actuator.u_max": 1300.0,
     },
     "realistic_rig": {},
 }
@@ -113,41 +115,41 @@ def run_and_measure(condition: str, case: Case, duration_s: float) -> tuple[str,
     return condition, case, case_metrics(trace), trace
 
 
-def stabilises(law: str, duration_s: float, **overrides: Any) -> bool:
-    """Whether ``law`` (exact-state firmware, no observer) stabilises from pi/9 on the realistic rig."""
+def stabilises(law: str, duration_s: float, observer: str = "none", **overrides: Any) -> bool:
+    """Whether ``law`` with ``observer`` ("none": backward differences) stabilises from pi/9 on the realistic rig."""
     from hil.paper_tables import is_stabilized
 
-    case = Case("sweep", law, law, "none")
+    case = Case("sweep", law, law, observer)
     return is_stabilized(run_case("realistic_rig", case, duration_s, **overrides))
 
 
-def stability_limit(law: str, key: str, candidates: tuple[float, ...] | list[float],
-                    duration_s: float) -> dict[str, Any]:
+def stability_limit(law: str, key: str, candidates: tuple[float, ...] | list[float], duration_s: float,
+                    observer: str = "none") -> dict[str, Any]:
     """Pool task: bisection for the last of ``candidates`` (ordered from benign to harsh) that still stabilises.
 
     Assumes one transition from stable to unstable along the list (checked at both ends). Returns
-    ``{"law", "key", "limit", "first_unstable", "runs": [[value, stable], ...]}``; ``limit`` is None when even
-    the first candidate fails and ``first_unstable`` None when even the last succeeds.
+    ``{"law", "observer", "key", "limit", "first_unstable", "runs": [[value, stable], ...]}``; ``limit`` is None
+    when even the first candidate fails and ``first_unstable`` None when even the last succeeds.
     """
     runs: list[list[Any]] = []
 
     def ok(i: int) -> bool:
-        stable = stabilises(law, duration_s, **{key: candidates[i]})
+        stable = stabilises(law, duration_s, observer, **{key: candidates[i]})
         runs.append([candidates[i], stable])
         return stable
 
     lo, hi = 0, len(candidates) - 1
     if not ok(lo):
-        return {"law": law, "key": key, "limit": None, "first_unstable": candidates[lo], "runs": runs}
+        return {"law": law, "observer": observer, "key": key, "limit": None, "first_unstable": candidates[lo], "runs": runs}
     if ok(hi):
-        return {"law": law, "key": key, "limit": candidates[hi], "first_unstable": None, "runs": runs}
+        return {"law": law, "observer": observer, "key": key, "limit": candidates[hi], "first_unstable": None, "runs": runs}
     while hi - lo > 1:  # invariant: candidates[lo] stable, candidates[hi] unstable
         mid = (lo + hi) // 2
         if ok(mid):
             lo = mid
         else:
             hi = mid
-    return {"law": law, "key": key, "limit": candidates[lo], "first_unstable": candidates[hi], "runs": runs}
+    return {"law": law, "observer": observer, "key": key, "limit": candidates[lo], "first_unstable": candidates[hi], "runs": runs}
 
 
 def to_jsonable(value: Any) -> Any:

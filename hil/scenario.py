@@ -54,7 +54,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "mode": Key("lockstep", str, _one_of("lockstep", "realtime"), "lockstep or realtime",
                     "lockstep: as fast as possible in simulated time; realtime: paced to the wall clock"),
         "spin_s": Key(0.0003, float, _nonneg, ">= 0", "real time: sleep until this long before a deadline, then spin"),
-        "progress": Key(True, bool, None, "", "show a progress bar for runs longer than a second of wall time"),
+        "progress": Key(True, bool, None, "", "show a progress bar while the run goes (cartpole-hil run)"),
     },
     "plant": {
         "m_p": Key(0.2, float, _pos, "> 0", "pendulum mass (kg)"),
@@ -103,7 +103,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "rearm_frames": Key(10, int, lambda v: v >= 1, ">= 1", "good frames in a row to leave SAFE"),
         "observer_init": Key("zero", str, _one_of("zero", "measured"), "zero or measured",
                              "observer initial state: zero (as the paper) or the first measurement"),
-        "gains": Key("", str, None, "", "gains.json to use; empty = the cached default design"),
+        "gains": Key("", str, lambda v: v == "" or Path(v).is_file(), "an existing gains.json file (or empty)",
+                     "gains.json to use (cartpole-hil design --out); empty = the cached default design"),
     },
     "disturbance": {
         "kind": Key("none", str, _one_of("none", "white"), "none or white"),

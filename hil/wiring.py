@@ -1,7 +1,7 @@
 """From a scenario to the pieces' own configuration objects (plant parameters, gains)."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 from hil.scenario import Scenario
 
@@ -30,3 +30,28 @@ def gains_for(sc: Scenario) -> dict[str, Any]:
     if path:
         return load_gains(path)
     return cached_design(DesignConfig(params=reference_params(sc)))
+
+
+def codec_config(sc: Scenario) -> Any:
+    """Frame scaling of a scenario (both nodes must agree on it, as on a real bus)."""
+    from bus.codec import CodecConfig
+
+    return CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
+                       force_lsb_n=sc["actuator.force_lsb_n"])
+
+
+def make_ioboard(sc: Scenario) -> Any:
+    from hil.ioboard import IoBoard
+
+    return IoBoard(codec_config(sc), u_max=sc["actuator.u_max"], dac_lsb_n=sc["actuator.dac_lsb_n"],
+                   watchdog_s=sc["actuator.watchdog_s"])
+
+
+def make_firmware(sc: Scenario, clock: Callable[[], float]) -> Any:
+    """The controller firmware of a scenario, with its gains loaded once."""
+    from controller.firmware import Firmware
+
+    return Firmware(gains_for(sc), law=sc["controller.law"], observer=sc["controller.observer"],
+                    period_s=sc["controller.period_s"], codec=codec_config(sc), u_max=sc["actuator.u_max"],
+                    timeout_s=sc["controller.timeout_s"], rearm_frames=sc["controller.rearm_frames"],
+                    observer_init=sc["controller.observer_init"], clock=clock)

@@ -166,6 +166,20 @@ def test_bad_input_is_refused_before_anything_runs(tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip() == "error: scenario key 'bus.drop_rate' must be in [0, 1], got 2.0"
     assert not out.exists()
+    bad = tmp_path / "gains.json"
+    bad.write_text('{"lqr": {"K": [1, 2]}}')
+    res = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--set", f"controller.gains={bad}",
+                          "--out", str(out)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and res.stderr.startswith("error: gains file") and len(res.stderr.splitlines()) == 1
+    assert not out.exists()
+
+
+def test_a_finished_run_is_not_overwritten(default_run):
+    before = (default_run.out_dir / "metrics.json").read_bytes()
+    res = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--out", str(default_run.out_dir)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "already holds a run" in res.stderr
+    assert (default_run.out_dir / "metrics.json").read_bytes() == before
 
 
 def test_view_command_points_at_the_recording(default_run):
