@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from typing import Sequence
+from typing import NoReturn, Sequence
 
 from hil.errors import CartpoleError
 
@@ -27,9 +27,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one ``error: ...`` line (with the command's name) and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """Build the parser; only the selected command's module is imported (keeps start-up fast)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="cartpole-hil",
         description="Virtual hardware-in-the-loop rig for an inverted pendulum on a cart.",
     )
