@@ -181,7 +181,8 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     paper_figures(traces, out_dir, settings["duration_s"])
     settings.update(quick=quick, workers=workers, phi0=runs.PHI0, seed=runs.SEED, noise_power=runs.NOISE_POWER,
                     noise_sample_s=runs.NOISE_SAMPLE_S, reference_dt=runs.REFERENCE_DT,
-                    ideal_overrides=runs.RIG_OVERRIDES["ideal_rig"], response_band=RESPONSE_BAND,
+                    ideal_overrides=runs.RIG_OVERRIDES["ideal_rig"],
+                    ideal_observer_force=runs.IDEAL_OBSERVER_FORCE, response_band=RESPONSE_BAND,
                     response_dwell_s=RESPONSE_DWELL_S, wall_time_s=time.perf_counter() - wall0)
     results["settings"] = settings
     (out_dir / "paper.json").write_text(json.dumps(paper_json(results), indent=1, allow_nan=False))

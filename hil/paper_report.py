@@ -128,7 +128,9 @@ def render_report(results: Mapping[str, Any]) -> str:
         "1. **paper**: continuous-time plant and controller with exact states, observers integrated with the "
         f"plant (`controller.simulate`, RK45, rtol 1e-9), sampled every {s['reference_dt'] * 1e3:g} ms.",
         "2. **ideal rig**: the full HIL rig (FMU, I/O board, CAN codec and channel, firmware) with "
-        + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_overrides"].items()) + ".",
+        + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_overrides"].items()) + "; in runs with an observer "
+        + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_observer_force"].items())
+        + " (the observers started at zero ask for up to about 1200 N; the paper's model has no limit).",
         "3. **realistic rig**: the default scenario (4096 counts/rev, 0.1 mm cart encoder, 1 Mbit/s, 50 us "
         "latency, 10 us jitter, 1 kHz sensor and firmware, 100 N force limit, 0.01 N DAC).",
         "",

@@ -6,7 +6,7 @@ Conditions:
   states (observers integrated with the plant), as the paper's Simulink model.
 - ``ideal_rig``: the HIL rig with quantisation and delays made negligible (2^20 counts per revolution, 10 um cart
   encoder, 100 Mbit/s, no latency or jitter, sensor and firmware at 10 kHz, no DAC step, no force limit in
-  reach, 0.04 N force resolution): it must agree with ``paper``, which shows the rig itself adds no error.
+  reach): it must agree with ``paper``, which shows the rig itself adds no error.
 - ``realistic_rig``: the default scenario (4096 counts per revolution, 0.1 mm, 1 Mbit/s with 50 us latency and
   10 us jitter, 1 kHz firmware, 100 N force limit).
 
@@ -25,12 +25,14 @@ RIG_OVERRIDES: dict[str, dict[str, Any]] = {
     "ideal_rig": {
         "sensor.encoder_cpr": 2 ** 20, "sensor.cart_lsb_m": 1e-5, "sensor.period_s": 1e-4,
         "controller.period_s": 1e-4, "bus.bitrate": 100_000_000, "bus.latency_s": 0.0, "bus.jitter_s": 0.0,
-        # The ESO started at zero asks for about 1200 N at start-up: a force range beyond that, so that the
-        # ideal rig does not saturate where the paper's model has no limit (16-bit ForceCommand, 0.04 N).
-        "actuator.dac_lsb_n": 0.0, "actuator.force_lsb_n": 0.04, "actuator.u_max": 1300.0,
+        "actuator.dac_lsb_n": 0.0, "actuator.u_max": 300.0,
     },
     "realistic_rig": {},
 }
+# The observers started at zero ask for up to about 1200 N at start-up (the ESO): in the ideal rig their runs
+# get a force range beyond that (16-bit ForceCommand at 0.04 N), since the paper's model has no limit; the
+# exact-state runs keep 0.01 N, whose rounding bias moves the cart less.
+IDEAL_OBSERVER_FORCE = {"actuator.force_lsb_n": 0.04, "actuator.u_max": 1300.0}
 PHI0 = math.pi / 9
 NOISE_POWER = 0.01  # the paper's "noise power of 0.01", on the cart force input d (N^2 s)
 NOISE_SAMPLE_S = 0.01  # our choice (the paper gives none): 10 ms hold, so the force has a std of 1 N
@@ -74,6 +76,8 @@ def scenario_overrides(condition: str, case: Case, duration_s: float, **extra: A
         "disturbance.power": NOISE_POWER, "disturbance.sample_s": NOISE_SAMPLE_S,
     }
     over.update(RIG_OVERRIDES[condition])
+    if condition == "ideal_rig" and case.observer != "none":
+        over.update(IDEAL_OBSERVER_FORCE)
     over.update(extra)
     return over
 
