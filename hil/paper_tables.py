@@ -107,10 +107,12 @@ def case_metrics(trace: Mapping[str, np.ndarray]) -> dict[str, float | bool | No
     if hat is not None and np.all(np.isfinite(hat)) and np.any(hat != trace["phi_dot"]):
         err = hat - trace["phi_dot"]
         later = t > 0.0  # at t = 0 both start at zero: the error is exactly 0 there
+        tail = t >= t[-1] - STABLE_TAIL_S
         out.update(
             rms_error=float(np.sqrt(np.mean(err ** 2))),
             max_error=float(np.max(np.abs(err))),
             min_error=float(np.min(np.abs(err[later]))),
+            tail_rms_error=float(np.sqrt(np.mean(err[tail] ** 2))),  # the floor once the transient is over
             response_s=response_time(t, err, RESPONSE_BAND * float(np.max(np.abs(trace["phi_dot"])))),
         )
     return out
