@@ -75,6 +75,21 @@ def test_recording_is_a_valid_rrd(default_run):
     assert "verified without error" in (res.stdout + res.stderr)
 
 
+def test_recording_holds_every_series_and_a_blueprint(default_run):
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(default_run.out_dir / "recording.rrd"))
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    summary = str(reader.store().summary())
+    for entity in ("/angle/true", "/angle/measured", "/angular_velocity/true", "/angular_velocity/estimated",
+                   "/cart/x", "/cart/x_dot", "/force/commanded", "/force/applied", "/force/disturbance",
+                   "/bus/frames_sent", "/bus/frames_delivered", "/bus/frames_dropped", "/bus/frames_rejected",
+                   "/firmware/state"):
+        assert f"{entity} rows=10000 static=False timelines=['sim_time']" in summary, entity
+    assert f"/bus/latency_us rows={default_run.metrics['frames_delivered']} " in summary
+    assert "/animation/cart rows=500 " in summary and "/animation/pole rows=500 " in summary  # 50 fps
+
+
 def test_plant_states_follow_the_plant_equations_with_the_applied_force(default_run):
     """Integrate the reference model from each logged state with the logged inputs: the FMU is in the loop."""
     tr, inp = default_run.trace, default_run.inputs
