@@ -10,6 +10,7 @@ controller.
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import signal
 import threading
@@ -102,7 +103,8 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     loop = _Loop(rig, buffers, log, progress=progress)
     interrupted = False
     try:
-        loop.run()
+        with _collector_paused():
+            loop.run()
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -257,6 +259,22 @@ class _Loop:
         if bar is not None:
             bar.update(max(0.0, t_end - bar.n))
             bar.close()
+
+
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[None]:
+    """No cyclic garbage collection during the loop: a full collection over the imported libraries' objects
+    takes milliseconds (a deadline miss in real time); the loop's own garbage is freed by reference counting."""
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
 
 
 @contextlib.contextmanager
