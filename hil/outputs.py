@@ -33,6 +33,17 @@ class _TimedLog:
         self.writer.stop()
 
 
+def is_stabilized(t: np.ndarray, phi: np.ndarray) -> bool:
+    """Upright and not diverging at the end: over the last second |phi| stays below STABLE_PHI_RAD, and either
+    below 0.01 rad or with a smaller peak than over the second before (a growing oscillation is not stable)."""
+    final = t > t[-1] - FINAL_WINDOW_S
+    before = (t > t[-1] - 2 * FINAL_WINDOW_S) & ~final
+    peak = float(np.max(np.abs(phi[final])))
+    if peak > STABLE_PHI_RAD:
+        return False
+    return peak <= 0.01 or (bool(before.any()) and peak < float(np.max(np.abs(phi[before]))))
+
+
 def open_can_log(sc: Scenario, out_dir: Path) -> Any:
     from bus.canlog import CanLogWriter
 
@@ -48,9 +59,8 @@ def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str,
     t, x, phi = a["t"], a["x"], a["phi"]
     n = t.size
     err = a["phi_dot_hat"] - a["phi_dot"] if sc["controller.observer"] != "none" else np.zeros(n)
-    final = t >= (t[-1] - FINAL_WINDOW_S) if n else np.zeros(0, bool)
     fell = bool(n and np.max(np.abs(phi)) >= FELL_RAD)
-    stabilized = bool(n and not fell and np.max(np.abs(phi[final])) <= STABLE_PHI_RAD and not interrupted)
+    stabilized = bool(n and not fell and not interrupted and is_stabilized(t, phi))
     lat = np.asarray(rig["latencies"], dtype=float)
     late = np.asarray(rig["lateness"], dtype=float)
     sim = float(rig["sim_time_s"])
