@@ -141,14 +141,18 @@ def realistic_changes(results: Mapping[str, Any]) -> list[str]:
                          f"{_f(a['peak_abs_u_n'], 3)} -> {_f(b['peak_abs_u_n'], 3)} N, RMS error over the last 2 s "
                          f"{_f(a.get('tail_rms_error'), 3)} -> {_f(b.get('tail_rms_error'), 3)}, response "
                          f"{_f(a.get('response_s'))} -> {_f(b.get('response_s'))} s.")
-    q = 2 * math.pi / 4096
+    from hil.scenario import load_scenario
+
+    sc = load_scenario(None)
+    cpr, u_max = sc["sensor.encoder_cpr"], sc["actuator.u_max"]
+    q = 2 * math.pi / cpr
     asks = max(float(m1[e][o]["peak_abs_u_n"]) for e in ("observers", "observers_disturbed") for o in ("hoicd", "eso"))
-    lines += ["", f"At 4096 counts/rev the angle quantum is {q:.2e} rad; an observer differentiates it, so its "
+    lines += ["", f"At {cpr} counts/rev the angle quantum is {q:.2e} rad; an observer differentiates it, so its "
               "estimate carries quantisation noise of the order of q / (observer time constant): the RMS error "
               "over the last 2 s (after the transient) is that floor, which the continuous-time model does not "
               "have; the start-up transient still dominates the whole-run RMS error. At 1 kHz the firmware also "
               "runs the observers in discrete time, the control is held for a period plus the bus delay, and the "
-              f"motor driver limits the force to 100 N, while the observer runs ask for up to {asks:.0f} N at "
+              f"motor driver limits the force to {u_max:g} N, while the observer runs ask for up to {asks:.0f} N at "
               "start-up under condition 1.", ""]
     changed = [c for c in results["claims"] if c["verdicts"]["paper"] != c["verdicts"]["realistic_rig"]]
     if changed:

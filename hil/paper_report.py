@@ -112,6 +112,17 @@ def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def _defaults_text() -> str:
+    from hil.scenario import load_scenario
+
+    sc = load_scenario(None)
+    return (f"{sc['sensor.encoder_cpr']} counts/rev, {sc['sensor.cart_lsb_m'] * 1e3:g} mm cart encoder, "
+            f"{sc['bus.bitrate'] / 1e6:g} Mbit/s, {sc['bus.latency_s'] * 1e6:g} us latency, "
+            f"{sc['bus.jitter_s'] * 1e6:g} us jitter, sensor every {sc['sensor.period_s'] * 1e3:g} ms, firmware "
+            f"every {sc['controller.period_s'] * 1e3:g} ms, {sc['actuator.u_max']:g} N force limit, "
+            f"{sc['actuator.dac_lsb_n']:g} N DAC")
+
+
 def render_report(results: Mapping[str, Any]) -> str:
     """The whole report.md."""
     s, ex = results["settings"], results["extras"]
@@ -131,8 +142,7 @@ def render_report(results: Mapping[str, Any]) -> str:
         + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_overrides"].items()) + "; in runs with an observer "
         + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_observer_force"].items())
         + " (the observers started at zero ask for up to about 1200 N; the paper's model has no limit).",
-        "3. **realistic rig**: the default scenario (4096 counts/rev, 0.1 mm cart encoder, 1 Mbit/s, 50 us "
-        "latency, 10 us jitter, 1 kHz sensor and firmware, 100 N force limit, 0.01 N DAC).",
+        "3. **realistic rig**: the default scenario (" + _defaults_text() + ").",
         "",
         "In Table 2 runs the firmware has no observer: condition 1 uses the exact phi_dot, the rigs a backward "
         "difference of the measured angle (the firmware's `none`). Disturbance (Table 3, column 2): "
