@@ -24,10 +24,10 @@ LAWS = tuple(TABLE2_COLUMNS.values())
 # observer, since a differentiating estimator is what a coarse encoder hurts most.
 SWEPT = tuple((law, "none") for law in LAWS) + (("integrated", "hoicd"), ("integrated", "eso"))
 FULL = {"duration_s": 10.0,
-        "bus.latency_s": tuple([50e-6] + [k * 1e-3 for k in range(1, 201)]),
+        "bus.latency_s": tuple([50e-6] + [round(k * 1e-3, 6) for k in range(1, 201)]),
         "sensor.encoder_cpr": tuple(2 ** k for k in range(12, 1, -1))}
 QUICK = {"duration_s": 7.0,
-         "bus.latency_s": tuple([50e-6] + [k * 20e-3 for k in range(1, 6)]),
+         "bus.latency_s": tuple([50e-6] + [round(k * 20e-3, 6) for k in range(1, 6)]),
          "sensor.encoder_cpr": (4096, 256, 16, 4)}
 # Conditions 1 and 2 must agree this closely. Table 2 runs have the same controller structure in both (exact
 # states in 1, backward differences at 10 kHz of a 2^20-count encoder in 2): the effective loop delay of the
