@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         t_rec = _best(lambda: run_scenario(sc, Path(tmp) / "rec"), args.repeat)
         t_bare = _best(lambda: run_scenario(sc, None, record=False), args.repeat)
         cmd = [sys.executable, "-m", "hil.cli", "run", "--quiet", "--set", "run.duration_s=0.001",
-               "--set", "record.rerun=false", "--out", str(Path(tmp) / "startup")]
+               "--set", "record.rerun=false", "--overwrite", "--out", str(Path(tmp) / "startup")]
         t_start = _best(lambda: subprocess.run(cmd, check=True, capture_output=True), args.repeat)
     print(f"simulate_fmu, 10 s at 1 ms (CS):           {t_sim * 1e3:8.1f} ms")
     print(f"rig, default 10 s, lockstep, recording:     {t_rec * 1e3:8.1f} ms   "

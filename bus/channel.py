@@ -33,12 +33,14 @@ import heapq
 import itertools
 import math
 import os
+import queue
 import random
 from dataclasses import dataclass
 from typing import Any
 
 import can
 from can.interfaces.virtual import VirtualBus
+from can.interfaces.virtual import channels_lock as virtual_channels_lock
 
 from bus.timing import IFS_BITS, frame_bits
 from hil.errors import BusError, ConfigError
@@ -389,9 +391,17 @@ class _LockstepVirtualBus(VirtualBus):
     """python-can's virtual bus, minus the per-receiver deep copy.
 
     The channel model already builds a fresh Message for every receiver, so the copy that VirtualBus.send makes
-    (about half of the cost of a hop) protects nothing here; everything else (queues, recv, filters) is
+    (about half of the cost of a hop) protects nothing here; the receive path (recv, filters, timeouts) is
     python-can's own.
     """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        # A C-implemented SimpleQueue in place of queue.Queue: the same FIFO semantics, a third of the cost.
+        with virtual_channels_lock:
+            fast: queue.SimpleQueue = queue.SimpleQueue()
+            self.channel[self.channel.index(self.queue)] = fast
+            self.queue = fast  # type: ignore[assignment]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._check_if_open()

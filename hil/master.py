@@ -266,7 +266,6 @@ def _collector_paused() -> Iterator[None]:
     """No cyclic garbage collection during the loop: a full collection over the imported libraries' objects
     takes milliseconds (a deadline miss in real time); the loop's own garbage is freed by reference counting."""
     was_enabled = gc.isenabled()
-    gc.collect()
     gc.freeze()
     gc.disable()
     try:

@@ -6,6 +6,7 @@ that other tools can rebuild it; the FMI headers come with any FMI importer, e.g
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import shlex
@@ -38,6 +39,12 @@ def _compiler() -> list[str]:
 
 
 def _compiler_identity(cc: list[str]) -> str:
+    return _compiler_identity_of(tuple(cc))
+
+
+@functools.lru_cache(maxsize=8)
+def _compiler_identity_of(cc: tuple[str, ...]) -> str:
+    """Path and version line of the compiler (asked once per process: every run checks the cache)."""
     try:
         out = subprocess.run([*cc, "--version"], capture_output=True, text=True, timeout=30).stdout
     except OSError as exc:
