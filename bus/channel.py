@@ -212,7 +212,11 @@ class Channel:
 
     # -- submitting ------------------------------------------------------------------------------------------
     def submit(self, t: float, msg: can.Message, sender: str) -> None:
-        """Queue ``msg`` for transmission by node ``sender`` at simulated time ``t`` (s)."""
+        """Queue ``msg`` for transmission by node ``sender`` at simulated time ``t`` (s).
+
+        The channel takes the Message over (a transceiver's mailbox): it is delivered as the first receiver's
+        copy, with the delivery timestamp, so the sender must not reuse it.
+        """
         if sender not in self._state.last_delivery:
             raise BusError(f"unknown CAN node '{sender}' (nodes: {', '.join(self.nodes)})")
         if t < self._now:
@@ -314,8 +318,9 @@ class Channel:
         if t_del is None:
             self.frames_dropped += 1
             return
-        data = bytearray(f.msg.data)  # a copy: python-can Messages keep a bytearray they are given
+        data = f.msg.data
         if f.fault_bit >= 0:
+            data = bytearray(data)  # the sender's frame is left as it was sent
             data[f.fault_bit >> 3] ^= 1 << (f.fault_bit & 7)
             self.frames_corrupted += 1
         last = self._state.last_delivery
@@ -323,8 +328,12 @@ class Channel:
         for node in self.nodes:
             if node != f.sender:
                 t_node = last[node]  # already FIFO-adjusted by the planner
-                msg = can.Message(timestamp=t_node, arbitration_id=f.msg.arbitration_id, is_extended_id=False,
-                                  data=data, is_rx=True)
+                if first:  # the submitted Message itself becomes the first receiver's copy
+                    msg = f.msg
+                    msg.timestamp, msg.is_rx, msg.data = t_node, True, data
+                else:
+                    msg = can.Message(timestamp=t_node, arbitration_id=f.msg.arbitration_id, is_extended_id=False,
+                                      data=bytearray(data), is_rx=True)
                 heapq.heappush(self._deliveries,
                                (t_node, self._next_seq(), Delivery(msg, f.sender, node, f.t, t_node - f.t), first))
                 first = False

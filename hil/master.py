@@ -179,6 +179,8 @@ class _Loop:
         f_t, f_lat = buf.frame_t, buf.frame_latency
         in_t, in_u, in_d = buf.input_t, buf.input_u, buf.input_d
         channel = link.channel
+        next_delivery = channel.next_event_time
+        plant_recv, controller_recv = link.bus("plant").recv, link.bus("controller").recv
         has_stop = sc["plant.track_limit"] > 0.0
         lateness = self.lateness
         bar = _progress_bar(t_end) if self.progress else None
@@ -194,7 +196,7 @@ class _Loop:
             self.log.offset = time.time()  # real-time logs carry wall-clock timestamps
         next_bar = 0.0
         while True:
-            t_deliver = link.next_event_time()
+            t_deliver = next_delivery()
             t_watch = io.trip_at
             t = min(t_sensor, t_ctrl, t_deliver, t_watch, t_dist)
             if t > t_end + 1e-12:
@@ -209,14 +211,15 @@ class _Loop:
                     f_t.append(t)
                     f_lat.append(dl.latency)
                     # the receiving node's bus hands the frame over (FIFO: it is the one just delivered)
-                    msg = link.recv(dl.receiver)
                     if dl.receiver == "plant":
+                        msg = plant_recv(0)
                         if msg.arbitration_id == force_id:
                             if t > plant.time:
                                 plant.do_step(t - plant.time)
-                            io.on_force_frame(bytes(msg.data), t)
+                            io.on_force_frame(msg.data, t)
                     else:
-                        fw.receive(msg.arbitration_id, bytes(msg.data), t)
+                        msg = controller_recv(0)
+                        fw.receive(msg.arbitration_id, msg.data, t)
             if t_watch <= t:
                 io.check_watchdog(t)
             if t_dist <= t:
