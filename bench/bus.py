@@ -86,25 +86,32 @@ def _channel(n: int) -> tuple[float, float, float]:
     return clean, faulty, bits_us
 
 
-def _virtual_bus(n: int) -> tuple[float, float]:
+def _hop_costs(tx, rx, msg, n: int) -> tuple[float, float]:
+    def hop(k: int) -> None:
+        for _ in range(k):
+            tx.send(msg)
+            rx.recv(0)
+
+    def empty(k: int) -> None:
+        for _ in range(k):
+            rx.recv(0)
+
+    return _per_call_us(hop, n), _per_call_us(empty, n)
+
+
+def _virtual_bus(n: int) -> tuple[float, float, float]:
+    """The lockstep link's buses, and python-can's stock virtual bus for comparison."""
     import can
 
     from bus.channel import LockstepLink
 
     msg = can.Message(arbitration_id=0x100, data=bytes(7), is_extended_id=False)
     with LockstepLink() as link:
-        tx, rx = link.bus("plant"), link.bus("controller")
-
-        def hop(k: int) -> None:
-            for _ in range(k):
-                tx.send(msg)
-                rx.recv(0)
-
-        def empty(k: int) -> None:
-            for _ in range(k):
-                rx.recv(0)
-
-        return _per_call_us(hop, n), _per_call_us(empty, n)
+        hop, empty = _hop_costs(link.bus("plant"), link.bus("controller"), msg, n)
+    with can.Bus(interface="virtual", channel="bench-stock") as tx, \
+            can.Bus(interface="virtual", channel="bench-stock") as rx:
+        stock, _ = _hop_costs(tx, rx, msg, n)
+    return hop, empty, stock
 
 
 def run(args: argparse.Namespace) -> int:
@@ -116,9 +123,11 @@ def run(args: argparse.Namespace) -> int:
     clean, faulty, bits_us = _channel(n)
     print(f"channel, per frame (submit, next_event_time, pop_due): {clean:7.2f} us clean, {faulty:.2f} us with "
           f"jitter/loss/faults (frame_bits alone {bits_us:.2f} us)")
-    hop, empty = _virtual_bus(n)
-    print(f"python-can virtual bus, send + recv(0) of one frame: {hop:7.2f} us; empty recv(0) {empty:.2f} us "
-          f"(hop / channel model {hop / clean:.2f}x)")
+    hop, empty, stock = _virtual_bus(n)
+    print(f"python-can virtual bus (lockstep link), send + recv(0) of one frame: {hop:7.2f} us; empty recv(0) "
+          f"{empty:.2f} us (hop / channel model {hop / clean:.2f}x)")
+    print(f"python-can stock virtual bus, send + recv(0) of one frame:          {stock:7.2f} us "
+          f"(stock / lockstep link {stock / hop:.2f}x: the per-receiver deep copy and queue.Queue)")
     per_ms = 2 * (ours / 2 + clean + hop)
     print(f"bus share of one 1 ms control period (2 frames): {per_ms:.1f} us "
           f"= {per_ms / 1000 * 100:.1f}% of real time; at 25x real time the period has {1000 / 25:.0f} us")
