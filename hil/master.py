@@ -22,7 +22,6 @@ from typing import Any, Iterator
 import can
 import numpy as np
 
-from hil.errors import CartpoleError
 from hil.recorder import RunBuffers
 from hil.scenario import Scenario
 
@@ -146,8 +145,8 @@ class _Loop:
             "frames_delivered": self.delivered,
             "frames_dropped": ch.frames_dropped,
             "frames_rejected": self.rig.firmware.frames_rejected + self.rig.io.frames_rejected,
-            "frames_corrupted": getattr(ch, "frames_corrupted", 0),
-            "retransmissions": getattr(ch, "retransmissions", 0),
+            "frames_corrupted": ch.frames_corrupted,
+            "retransmissions": ch.retransmissions,
             "busy_time_s": ch.busy_time_s,
             "latencies": self.buffers.frame_latency,
             "lateness": self.lateness,
@@ -155,8 +154,8 @@ class _Loop:
             "watchdog_trips": self.rig.io.watchdog_trips,
             "encoder_saturations": self.rig.io.encoder_saturations,
             "firmware": {k: getattr(self.rig.firmware, k) for k in
-                         ("crc_errors", "counter_errors", "timeouts", "frames_ok", "frames_rejected")
-                         if hasattr(self.rig.firmware, k)},
+                         ("crc_errors", "counter_errors", "timeouts", "frames_ok", "frames_rejected",
+                          "nonfinite_faults", "tick_overruns")},
         }
 
     def run(self) -> None:
@@ -311,4 +310,3 @@ def _progress_bar(total: float) -> Any:
                 leave=False)
 
 
-__all__ = ["RunResult", "Rig", "run_scenario", "CartpoleError"]
