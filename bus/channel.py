@@ -437,6 +437,7 @@ class LockstepLink:
     """
 
     _names = itertools.count(1)
+    polls = False  # deliveries are scheduled: next_event_time() says when
 
     def __init__(self, config: ChannelConfig | None = None, *, channel_name: str | None = None,
                  log: Any = None) -> None:
@@ -453,6 +454,10 @@ class LockstepLink:
             self.shutdown()
             raise
 
+    def attach_log(self, log: Any) -> None:
+        """Feed ``log`` the traffic (see :meth:`Channel.attach_log`)."""
+        self.channel.attach_log(log)
+
     def bus(self, node: str) -> can.BusABC:
         """The python-can bus of ``node`` (``"plant"`` or ``"controller"``)."""
         try:
@@ -465,10 +470,14 @@ class LockstepLink:
         self.channel.submit(t, msg, node)
 
     def advance(self, t: float) -> list[Delivery]:
-        """Carry every frame due by ``t`` to its receiver's bus; returns those deliveries."""
+        """Carry every frame due by ``t`` across python-can: sent on its sender's bus, read back from its
+        receiver's bus (FIFO, so it is the frame just sent); returns those deliveries with ``msg`` as the
+        receiving bus handed it over."""
         deliveries = self.channel.pop_due(t)
+        buses = self._buses
         for d in deliveries:
-            self._buses[d.sender].send(d.msg)
+            buses[d.sender].send(d.msg)
+            d.msg = buses[d.receiver].recv(0)
         return deliveries
 
     def next_event_time(self) -> float:

@@ -1,8 +1,10 @@
 """The continuous-time closed loop used as the paper's condition: reference plant + law (+ observer ODEs).
 
-No bus, no sampling: the law sees the exact x, x_dot and phi, and either the exact phi_dot (observer "none")
-or the observer's estimate xh2; the observer ODEs (controller.observers) are integrated with the plant by
-solve_ivp (RK45, rtol 1e-9, atol 1e-11). The run stops early if the pendulum falls (|phi| >= pi/2).
+No bus, no sampling: the law sees the exact x and phi, either the exact phi_dot (observer "none") or the
+observer's estimate xh2, and either the exact x_dot (``cart_velocity="exact"``, the paper's model) or the
+estimate of a second differentiator on x (``"hoicd"``, the firmware's structure: controller/firmware.py). The
+observer ODEs (controller.observers) are integrated with the plant by solve_ivp (RK45, rtol 1e-9,
+atol 1e-11). The run stops early if the pendulum falls (|phi| >= pi/2).
 """
 from __future__ import annotations
 
@@ -16,12 +18,14 @@ from controller.laws import OBSERVERS, make_law
 from hil.errors import ConfigError
 
 OBSERVER_INITS = ("zero", "measured")
+CART_VELOCITIES = ("exact", "hoicd")
 
 
 def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, Any] | None = None,
                          phi0: float = math.pi / 9, x0: float = 0.0, duration: float = 10.0,
                          d_fn: Callable[[float], float] | None = None, params=None,
-                         observer_init: str = "zero", sample_dt: float = 1e-3) -> dict[str, np.ndarray]:
+                         observer_init: str = "zero", sample_dt: float = 1e-3,
+                         cart_velocity: str = "exact") -> dict[str, np.ndarray]:
     """Simulate the closed loop from [x0, 0, phi0, 0] and sample it every `sample_dt`.
 
     Parameters
@@ -30,11 +34,14 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
     gains : a gains document; default ``cached_design()`` for `params`.
     d_fn : disturbance force d(t) in N (added by the reference plant); None for none.
     params : PlantParams of the simulated plant (default the paper's values).
-    observer_init : "zero" (the paper: xh = 0) or "measured" (xh1 = phi0, the rest 0).
+    observer_init : "zero" (the paper: xh = 0) or "measured" (xh1 = phi0, the rest 0); also the start of the
+        cart-velocity differentiator (xh1 = x0).
+    cart_velocity : "exact" (the law gets x_dot) or "hoicd" (the law gets the estimate of a continuous-time
+        ``hoicd_rhs`` on x, as the firmware runs a ``Hoicd`` on the cart encoder).
 
     Returns
     -------
-    dict with arrays t, x, x_dot, phi, phi_dot, phi_dot_hat, u, and ``fell`` (a 0-d bool array).
+    dict with arrays t, x, x_dot, x_dot_hat, phi, phi_dot, phi_dot_hat, u, and ``fell`` (a 0-d bool array).
     """
     from scipy.integrate import solve_ivp
 
@@ -44,6 +51,8 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
         raise ConfigError(f"controller.observer must be one of {', '.join(OBSERVERS)}, got {observer!r}")
     if observer_init not in OBSERVER_INITS:
         raise ConfigError(f"observer_init must be one of {', '.join(OBSERVER_INITS)}, got {observer_init!r}")
+    if cart_velocity not in CART_VELOCITIES:
+        raise ConfigError(f"cart_velocity must be one of {', '.join(CART_VELOCITIES)}, got {cart_velocity!r}")
     if not (duration > 0 and sample_dt > 0):
         raise ConfigError(f"duration and sample_dt must be positive, got {duration!r}, {sample_dt!r}")
     p = params or reference.PlantParams()
@@ -56,17 +65,23 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
     m_p, m_c, l = gp["m_p"], gp["m_c"], gp["l"]
     d_of = d_fn or (lambda t: 0.0)
 
-    def control(s: np.ndarray) -> tuple[float, float]:
-        est = s[5] if observer != "none" else s[3]
-        return u_of(s[0], s[1], s[2], est), est
+    # State: plant [x, x_dot, phi, phi_dot], then the phi observer (3), then the x differentiator (3).
+    iv = 4 + (3 if observer != "none" else 0)  # first state of the x differentiator
+
+    def control(s: np.ndarray) -> tuple[float, float, float]:
+        w = s[5] if observer != "none" else s[3]
+        v = s[iv + 1] if cart_velocity == "hoicd" else s[1]
+        return u_of(s[0], v, s[2], w), w, v
 
     def rhs(t: float, s: np.ndarray) -> list[float]:
-        u, _ = control(s)
+        u = control(s)[0]
         dx = list(reference.derivatives(s[0], s[1], s[2], s[3], u, d_of(t), p))
         if observer == "hoicd":
             dx += obs.hoicd_rhs(s[4:7], s[2])
         elif observer == "eso":
             dx += obs.eso_rhs(s[4:7], s[2], obs.eso_input_gain(s[2], m_p, m_c, l) * u)
+        if cart_velocity == "hoicd":
+            dx += obs.hoicd_rhs(s[iv:iv + 3], s[0])
         return dx
 
     def fallen(t: float, s: np.ndarray) -> float:
@@ -76,13 +91,15 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
     s0 = [x0, 0.0, phi0, 0.0]
     if observer != "none":
         s0 += [phi0 if observer_init == "measured" else 0.0, 0.0, 0.0]
+    if cart_velocity == "hoicd":
+        s0 += [x0 if observer_init == "measured" else 0.0, 0.0, 0.0]
     t_eval = np.arange(0.0, duration + sample_dt / 2, sample_dt)
     sol = solve_ivp(rhs, (0.0, float(t_eval[-1])), s0, t_eval=t_eval, rtol=1e-9, atol=1e-11, events=fallen,
                     max_step=sample_dt if d_fn is not None else np.inf)
     y = sol.y
-    u_est = np.array([control(y[:, i]) for i in range(y.shape[1])]).reshape(-1, 2)
-    return {"t": sol.t, "x": y[0], "x_dot": y[1], "phi": y[2], "phi_dot": y[3], "phi_dot_hat": u_est[:, 1],
-            "u": u_est[:, 0], "fell": np.array(sol.status == 1)}
+    u_est = np.array([control(y[:, i]) for i in range(y.shape[1])]).reshape(-1, 3)
+    return {"t": sol.t, "x": y[0], "x_dot": y[1], "x_dot_hat": u_est[:, 2], "phi": y[2], "phi_dot": y[3],
+            "phi_dot_hat": u_est[:, 1], "u": u_est[:, 0], "fell": np.array(sol.status == 1)}
 
 
 def stabilizes(law: str, phi0: float, *, gains: dict[str, Any] | None = None, duration: float = 20.0,

@@ -57,7 +57,7 @@ class Rig:
             self.io = make_ioboard(sc)
             self.now = 0.0
             self.firmware = make_firmware(sc, self._clock)
-            self.link = LockstepLink(ChannelConfig(
+            self.link = _realtime_link(sc) if _on_real_bus(sc) else LockstepLink(ChannelConfig(
                 bitrate=sc["bus.bitrate"], latency_s=sc["bus.latency_s"], jitter_s=sc["bus.jitter_s"],
                 drop_rate=sc["bus.drop_rate"], burst_drop_rate=sc["bus.burst_drop_rate"],
                 burst_length=sc["bus.burst_length"], bit_error_rate=sc["bus.bit_error_rate"],
@@ -94,7 +94,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
             if record:
                 log = outputs.open_can_log(scenario, out_dir)
                 if log is not None:
-                    rig.link.channel.attach_log(log)
+                    rig.link.attach_log(log)
     except BaseException:
         rig.close()
         raise
@@ -178,8 +178,8 @@ class _Loop:
         f_t, f_lat = buf.frame_t, buf.frame_latency
         in_t, in_u, in_d = buf.input_t, buf.input_u, buf.input_d
         channel = link.channel
-        next_delivery = channel.next_event_time
-        plant_recv, controller_recv = link.bus("plant").recv, link.bus("controller").recv
+        next_delivery = link.next_event_time
+        polls = link.polls
         has_stop = sc["plant.track_limit"] > 0.0
         lateness = self.lateness
         bar = _progress_bar(t_end) if self.progress else None
@@ -191,8 +191,8 @@ class _Loop:
         plant.set_inputs(0.0, 0.0)
         in_t.append(0.0); in_u.append(0.0); in_d.append(0.0)
         wall0 = time.perf_counter()
-        if self.log is not None and realtime:
-            self.log.offset = time.time()  # real-time logs carry wall-clock timestamps
+        if self.log is not None and realtime and not polls:
+            self.log.offset = time.time()  # real-time logs carry wall-clock timestamps (a real bus has its own)
         next_bar = 0.0
         while True:
             t_deliver = next_delivery()
@@ -204,20 +204,18 @@ class _Loop:
                 _wait_until(wall0 + t, spin_s)
             rig.now = t
             self.sim_time = t
-            if t_deliver <= t:
+            if polls or t_deliver <= t:
                 for dl in link.advance(t):
                     self.delivered += 1
                     f_t.append(t)
                     f_lat.append(dl.latency)
-                    # the receiving node's bus hands the frame over (FIFO: it is the one just delivered)
+                    msg = dl.msg  # as the receiving node's python-can bus handed it over
                     if dl.receiver == "plant":
-                        msg = plant_recv(0)
                         if msg.arbitration_id == force_id:
                             if t > plant.time:
                                 plant.do_step(t - plant.time)
                             io.on_force_frame(msg.data, t)
                     else:
-                        msg = controller_recv(0)
                         fw.receive(msg.arbitration_id, msg.data, t)
             if t_watch <= t:
                 io.check_watchdog(t)
@@ -261,6 +259,23 @@ class _Loop:
         if bar is not None:
             bar.update(max(0.0, t_end - bar.n))
             bar.close()
+
+
+def _on_real_bus(sc: Scenario) -> bool:
+    """A real-time run with a configured interface or channel puts both nodes on that python-can bus."""
+    return sc["run.mode"] == "realtime" and (sc["bus.interface"] != "virtual" or sc["bus.channel"] != "")
+
+
+def _realtime_link(sc: Scenario) -> Any:
+    from bus.canbus import RealtimeLink
+    from hil.errors import ConfigError
+
+    for key in ("bus.drop_rate", "bus.burst_drop_rate", "bus.bit_error_rate", "bus.payload_fault_rate"):
+        if sc[key] != 0.0:
+            raise ConfigError(f"scenario key '{key}' ({sc[key]!r}) needs the channel model: on a real bus "
+                              f"(bus.interface '{sc['bus.interface']}', channel '{sc['bus.channel']}') the bus "
+                              f"does its own timing and faults; leave bus.channel empty to inject them")
+    return RealtimeLink(sc["bus.interface"], sc["bus.channel"] or "cartpole-hil", sc["bus.bitrate"])
 
 
 @contextlib.contextmanager

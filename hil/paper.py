@@ -29,14 +29,16 @@ FULL = {"duration_s": 10.0,
 QUICK = {"duration_s": 7.0,
          "bus.latency_s": tuple([50e-6] + [round(k * 20e-3, 6) for k in range(1, 6)]),
          "sensor.encoder_cpr": (4096, 256, 16, 4)}
-# Conditions 1 and 2 must agree this closely. Table 2 runs have the same controller structure in both (exact
-# states in 1, backward differences at 10 kHz of a 2^20-count encoder in 2): the effective loop delay of the
-# rig is about 1e-4 s against closed-loop time constants of 0.3 s and more, so trajectories agree to about
-# 1e-3 of their size and figures of merit to 1-2% (settling times are threshold crossings, the most
-# sensitive). With an observer the firmware also estimates x_dot (a second HOICD on the cart encoder) where
-# the paper's model uses the exact x_dot: only the observers' start-up peak, which comes before that
-# estimate matters, is compared there; the rest is reported.
-AGREEMENT_TOL = {"phi_rad": 2e-3, "x_m": 2e-3, "cell_rel": 0.02, "observer_peak_rel": 0.05}
+# Conditions 1 and 2 must agree this closely, each rig run against condition 1 of the same structure: exact
+# states against backward differences at 10 kHz of a 2^20-count encoder (Table 2 runs), and with an observer
+# condition 1 with x_dot from a HOICD on x, as the firmware (LIKE_FIRMWARE). The rig's effective loop delay
+# is about 1e-4 s (sample, 50 us controller phase, force held one tick). Against closed-loop time constants
+# of 0.3 s and more that gives trajectory differences of about 1e-4 rad and 4e-4 m (Table 2 runs); the
+# observers' time constants (3-10 ms) are closer to it, and their runs differ by about 7e-4 rad and 1.2e-3 m,
+# which halve at 20 kHz (measured: a first-order sampling error), plus up to 1.6e-3 m of cart drift over 10 s
+# from the 0.04 N force step those runs need for their 1200 N start-up (1e-4 m at 0.01 N). Hence 2e-3 on
+# both, and 2% on every figure of merit (settling times, threshold crossings, are the most sensitive).
+AGREEMENT_TOL = {"phi_rad": 2e-3, "x_m": 2e-3, "cell_rel": 0.02}
 
 
 def _sweep_name(law: str, observer: str) -> str:
@@ -63,6 +65,8 @@ def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
     for cond in ("ideal_rig", "paper", "realistic_rig"):
         for cases in runs.EXPERIMENTS.values():
             tasks += [("case", runs.run_and_measure, (cond, case, d)) for case in cases]
+    for exp in ("observers_disturbed", "observers"):
+        tasks += [("case", runs.run_and_measure, (runs.LIKE_FIRMWARE, case, d)) for case in runs.EXPERIMENTS[exp]]
     for law, observer in SWEPT:
         for key in ("bus.latency_s", "sensor.encoder_cpr"):
             tasks.append(("sweep", runs.stability_limit, (law, key, settings[key], d, observer)))
@@ -93,30 +97,45 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], workers: int, progress: b
         bar.close()
 
 
-def _agreement(metrics: dict, traces: dict) -> dict[str, Any]:
-    """Condition 1 against condition 2: trajectories on the reference grid and the figures of merit."""
+def _max_abs_diff(ref: dict, rig: dict, key: str) -> float:
+    return float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig[key]) - ref[key])))
+
+
+def _agreement(metrics: dict, traces: dict, like: dict, duration_s: float) -> dict[str, Any]:
+    """Condition 2 against condition 1 of the same structure: trajectories on the reference grid, the figures
+    of merit, and whether the force limit of the ideal rig is within reach of the force condition 1 asks for.
+
+    ``like`` holds the ``LIKE_FIRMWARE`` runs (``like["metrics"|"traces"][experiment][case]``), the reference of
+    the observer runs; the Table 2 runs are compared with condition 1 itself.
+    """
     agr: dict[str, Any] = {"runs": {}, "tolerances": AGREEMENT_TOL}
+    cases_by_name = {(c.experiment, c.name): c for cs in runs.EXPERIMENTS.values() for c in cs}
     for exp, cases in traces["paper"].items():
-        for case, ref in cases.items():
-            rig = traces["ideal_rig"][exp][case]
-            dphi = float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig["phi"]) - ref["phi"])))
-            dx = float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig["x"]) - ref["x"])))
+        for case, exact in cases.items():
+            rig, m_rig = traces["ideal_rig"][exp][case], metrics["ideal_rig"][exp][case]
+            same = exp != "controllers"
+            ref = like["traces"][exp][case] if same else exact
+            m_ref = like["metrics"][exp][case] if same else metrics["paper"][exp][case]
             rel = {}
             for key in _COMPARED:
-                a, b = metrics["paper"][exp][case].get(key), metrics["ideal_rig"][exp][case].get(key)
+                a, b = m_ref.get(key), m_rig.get(key)
                 if isinstance(a, float) and isinstance(b, float) and a != 0:
                     rel[key] = abs(b - a) / abs(a)
             worst = max(rel, key=rel.get) if rel else None
-            if exp == "controllers":
-                within = dphi <= AGREEMENT_TOL["phi_rad"] and dx <= AGREEMENT_TOL["x_m"] and \
-                    (worst is None or rel[worst] <= AGREEMENT_TOL["cell_rel"])
-            else:
-                within = rel.get("max_error", math.inf) <= AGREEMENT_TOL["observer_peak_rel"]
-            agr["runs"][f"{exp}/{case}"] = {"max_abs_phi_rad": dphi, "max_abs_x_m": dx,
-                                             "max_rel_cell": rel.get(worst) if worst else None,
-                                             "worst_cell": worst, "rel_max_error": rel.get("max_error"),
-                                             "compared": "all" if exp == "controllers" else "max_error",
-                                             "within": within}
+            run = {"reference": "paper, HOICD x_dot" if same else "paper",
+                   "max_abs_phi_rad": _max_abs_diff(ref, rig, "phi"), "max_abs_x_m": _max_abs_diff(ref, rig, "x"),
+                   "max_rel_cell": rel.get(worst) if worst else None, "worst_cell": worst,
+                   "peak_abs_u_n_reference": m_ref["peak_abs_u_n"], "peak_abs_u_n_rig": m_rig["peak_abs_u_n"],
+                   "u_max_rig_n": runs.scenario_overrides("ideal_rig", cases_by_name[exp, case],
+                                                           duration_s)["actuator.u_max"]}
+            if same:  # what the rig run differs from the paper's model, x_dot estimation included
+                run["exact_x_dot"] = {"max_abs_phi_rad": _max_abs_diff(exact, rig, "phi"),
+                                      "max_abs_x_m": _max_abs_diff(exact, rig, "x")}
+            run["within"] = bool(run["max_abs_phi_rad"] <= AGREEMENT_TOL["phi_rad"]
+                                 and run["max_abs_x_m"] <= AGREEMENT_TOL["x_m"]
+                                 and (worst is None or rel[worst] <= AGREEMENT_TOL["cell_rel"])
+                                 and run["peak_abs_u_n_reference"] < run["u_max_rig_n"])
+            agr["runs"][f"{exp}/{case}"] = run
     agr["agree"] = all(r["within"] for r in agr["runs"].values())
     return agr
 
@@ -158,11 +177,13 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     traces: dict[str, Any] = {c: {e: {} for e in runs.EXPERIMENTS} for c in runs.CONDITIONS}
     sweeps: dict[str, dict[str, Any]] = {_sweep_name(law, obs): {} for law, obs in SWEPT}
     extra_metrics: dict[str, Any] = {}
+    like: dict[str, Any] = {"metrics": {e: {} for e in runs.EXPERIMENTS}, "traces": {e: {} for e in runs.EXPERIMENTS}}
     for kind, res in _execute(_tasks(settings), workers, progress):
         if kind == "case":
             cond, case, m, tr = res
-            metrics[cond][case.experiment][case.name] = m
-            traces[cond][case.experiment][case.name] = tr
+            m_to, tr_to = (like["metrics"], like["traces"]) if cond == runs.LIKE_FIRMWARE else (metrics[cond], traces[cond])
+            m_to[case.experiment][case.name] = m
+            tr_to[case.experiment][case.name] = tr
         elif kind == "sweep":
             sweeps[_sweep_name(res["law"], res["observer"])][res["key"]] = res
         else:
@@ -172,7 +193,8 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
               "table3": {c: table3(metrics[c]) for c in runs.CONDITIONS}}
     results: dict[str, Any] = {
         "metrics": metrics, "tables": tables, "claims": evaluate(metrics), "sweeps": sweeps,
-        "agreement": _agreement(metrics, traces),
+        "agreement": _agreement(metrics, traces, like, settings["duration_s"]),
+        "like_firmware_metrics": {e: m for e, m in like["metrics"].items() if m},
     }
     results["extras"] = paper_explain.explain(metrics, extra_metrics, cached_design())
     results["realistic_text"] = paper_explain.realistic_changes(results)

@@ -22,6 +22,7 @@ def paper_json(results: Mapping[str, Any]) -> dict[str, Any]:
                    "conditions": results["tables"]["table3"]},
         "claims": results["claims"],
         "agreement_paper_vs_ideal_rig": results["agreement"],
+        "metrics_paper_hoicd_x_dot": results["like_firmware_metrics"],
         "stability_limits": results["sweeps"],
         "explanations": results["extras"],
         "metrics": results["metrics"],
@@ -91,24 +92,31 @@ def _sweep_lines(sweeps: Mapping[str, Any]) -> list[str]:
 
 
 def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
-    lines = ["| run | max abs diff phi (rad) | max abs diff x (m) | largest relative difference of a figure | "
-             "max error difference | compared | within |", "|---|---|---|---|---|---|---|"]
+    lines = ["| run | condition 1 variant | max abs diff phi (rad) | max abs diff x (m) | largest relative "
+             "difference of a figure | peak force asked, condition 1 / ideal rig / its limit (N) | within | "
+             "for comparison: vs exact x_dot, phi (rad) / x (m) |", "|---" * 8 + "|"]
     for name, a in agr["runs"].items():
-        lines.append(f"| {name} | {_num(a['max_abs_phi_rad'])} | {_num(a['max_abs_x_m'])} | "
-                     f"{_pct(a['max_rel_cell'])} ({a['worst_cell']}) | {_pct(a['rel_max_error'])} | "
-                     f"{a['compared']} | {a['within']} |")
+        ex = a.get("exact_x_dot")
+        vs_exact = f"{_num(ex['max_abs_phi_rad'])} / {_num(ex['max_abs_x_m'])}" if ex else "(same run)"
+        lines.append(f"| {name} | {a['reference']} | {_num(a['max_abs_phi_rad'])} | {_num(a['max_abs_x_m'])} | "
+                     f"{_pct(a['max_rel_cell'])} ({a['worst_cell']}) | {_num(a['peak_abs_u_n_reference'])} / "
+                     f"{_num(a['peak_abs_u_n_rig'])} / {_num(a['u_max_rig_n'])} | {a['within']} | {vs_exact} |")
     tol = agr["tolerances"]
-    lines += ["", f"Tolerances: Table 2 runs (the same controller structure in both conditions) within "
-                  f"{tol['phi_rad']:g} rad and {tol['x_m']:g} m along the trajectory and {100 * tol['cell_rel']:g}% "
-                  "on every figure of Tables 2 and 3 (minimum errors excluded, see below): the rig's effective loop delay "
-                  "at 10 kHz is about 1e-4 s against closed-loop time constants of 0.3 s and more, and a "
-                  "settling time, a threshold crossing, is the most sensitive figure. Runs with an observer: the "
-                  "firmware must also estimate x_dot from the cart encoder (a second HOICD, started at zero like "
-                  "the first), where the paper's model uses the exact x_dot; its lag during the first 0.1 s (when "
-                  "the cart accelerates at tens of m/s^2) changes the force and so the trajectory. There only the "
-                  f"observers' start-up peak, which comes first, is required to agree within "
-                  f"{100 * tol['observer_peak_rel']:g}%; the other differences are the cost of estimating x_dot, "
-                  f"not an error of the rig. Verdict: **{'agree' if agr['agree'] else 'DISAGREE'}**."]
+    lines += ["", "Each rig run is compared with condition 1 of the same structure. Table 2 runs: condition 1 "
+              "itself (exact states against backward differences at 10 kHz). Observer runs: the firmware also "
+              "estimates x_dot, with a second HOICD on the cart encoder started like the first, so they are "
+              "compared with condition 1 run with that differentiator in the loop (`cart_velocity=\"hoicd\"` of "
+              "`controller.simulate`); the last column shows how far they are from the paper's exact-x_dot "
+              "model, which is the cost of estimating x_dot, not an error of the rig. The tables and claims "
+              "use the exact-x_dot condition 1.",
+              "",
+              f"Tolerances, the same for every run: {tol['phi_rad']:g} rad and {tol['x_m']:g} m along the "
+              f"trajectory and {100 * tol['cell_rel']:g}% on every figure of Tables 2 and 3 (minimum errors "
+              "excluded, see below), and condition 1's peak force below the ideal rig's force limit (so that "
+              "the limit never acts). The rig's effective loop delay at 10 kHz is about 1e-4 s: small against "
+              "closed-loop time constants of 0.3 s and more, less so against the observers' 3-10 ms, which is "
+              "why the observer runs differ more; a settling time, a threshold crossing, is the most sensitive "
+              f"figure. Verdict: **{'agree' if agr['agree'] else 'DISAGREE'}**."]
     return lines
 
 
@@ -137,7 +145,10 @@ def render_report(results: Mapping[str, Any]) -> str:
         "Conditions:",
         "",
         "1. **paper**: continuous-time plant and controller with exact states, observers integrated with the "
-        f"plant (`controller.simulate`, RK45, rtol 1e-9), sampled every {s['reference_dt'] * 1e3:g} ms.",
+        f"plant (`controller.simulate`, RK45, rtol 1e-9), sampled every {s['reference_dt'] * 1e3:g} ms. The "
+        "law gets the exact x_dot, as in the paper's model: every table, figure and claim below uses this "
+        "variant. Only the check of condition 2 also runs the observer cases with x_dot estimated as the "
+        "firmware does (a HOICD on x).",
         "2. **ideal rig**: the full HIL rig (FMU, I/O board, CAN codec and channel, firmware) with "
         + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_overrides"].items()) + "; in runs with an observer "
         + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_observer_force"].items())

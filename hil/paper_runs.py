@@ -10,6 +10,11 @@ Conditions:
 - ``realistic_rig``: the default scenario (4096 counts per revolution, 0.1 mm, 1 Mbit/s with 50 us latency and
   10 us jitter, 1 kHz firmware, 100 N force limit).
 
+With an observer the firmware also estimates x_dot, by a second differentiator on the cart encoder, where the
+paper's model uses the exact x_dot. :data:`LIKE_FIRMWARE` names condition 1 run with that structure
+(``cart_velocity="hoicd"``): the like-for-like reference of the ideal rig's observer runs. The tables and
+claims keep the paper's exact x_dot.
+
 Every function here is a plain module-level function of picklable arguments, so a process pool can run them.
 """
 from __future__ import annotations
@@ -21,6 +26,7 @@ from typing import Any, Mapping
 import numpy as np
 
 CONDITIONS = ("paper", "ideal_rig", "realistic_rig")
+LIKE_FIRMWARE = "paper_hoicd_x_dot"  # condition 1 with x_dot estimated as the firmware does
 RIG_OVERRIDES: dict[str, dict[str, Any]] = {
     "ideal_rig": {
         "sensor.encoder_cpr": 2 ** 20, "sensor.cart_lsb_m": 1e-5, "sensor.period_s": 1e-4,
@@ -85,8 +91,11 @@ def scenario_overrides(condition: str, case: Case, duration_s: float, **extra: A
 def run_case(condition: str, case: Case, duration_s: float, **extra: Any) -> dict[str, np.ndarray]:
     """Run one case under one condition and return its trace (``TRACE_KEYS``, one row per sample or tick).
 
-    ``extra`` are scenario overrides for the rig conditions, or ``observer_init`` / ``params`` for ``paper``.
+    ``extra`` are scenario overrides for the rig conditions, or ``observer_init`` / ``params`` /
+    ``cart_velocity`` for ``paper``; ``LIKE_FIRMWARE`` is ``paper`` with ``cart_velocity="hoicd"``.
     """
+    if condition == LIKE_FIRMWARE:
+        return _run_reference(case, duration_s, cart_velocity="hoicd", **extra)
     if condition == "paper":
         return _run_reference(case, duration_s, **extra)
     from hil.master import run_scenario
@@ -100,14 +109,14 @@ def run_case(condition: str, case: Case, duration_s: float, **extra: Any) -> dic
     return trace
 
 
-def _run_reference(case: Case, duration_s: float, observer_init: str = "zero",
-                   params: Any = None) -> dict[str, np.ndarray]:
+def _run_reference(case: Case, duration_s: float, observer_init: str = "zero", params: Any = None,
+                   cart_velocity: str = "exact") -> dict[str, np.ndarray]:
     from controller.simulate import simulate_closed_loop
 
     out = simulate_closed_loop(
         case.law, case.observer, phi0=PHI0, x0=0.0, duration=duration_s, params=params,
         d_fn=disturbance_signal(duration_s) if case.disturbed else None, observer_init=observer_init,
-        sample_dt=REFERENCE_DT)
+        sample_dt=REFERENCE_DT, cart_velocity=cart_velocity)
     return {k: np.asarray(out[k], float) for k in TRACE_KEYS}
 
 

@@ -31,6 +31,12 @@ class Key:
     help: str = ""
 
 
+def _can_interfaces() -> set[str]:
+    import can
+
+    return set(can.interfaces.VALID_INTERFACES)
+
+
 def _pos(v: float) -> bool:
     return v > 0
 
@@ -81,8 +87,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "watchdog_s": Key(0.02, float, _pos, "> 0", "zero force when no valid command for this long"),
     },
     "bus": {
-        "interface": Key("virtual", str, None, "", "python-can interface for real-time runs"),
-        "channel": Key("", str, None, "", "python-can channel (real time); empty = a private virtual channel"),
+        "interface": Key("virtual", str, lambda v: v in _can_interfaces(), "a python-can interface name",
+                         "python-can interface of real-time runs and of the plant/controller nodes"),
+        "channel": Key("", str, None, "", "python-can channel (vcan0, can0, PCAN_USBBUS1, ...); empty in a "
+                       "run = the channel model on a private virtual bus"),
         "bitrate": Key(1_000_000, int, lambda v: 10_000 <= v <= 1_000_000_000, "in [1e4, 1e9]", "bit/s"),
         "latency_s": Key(50e-6, float, lambda v: 0 <= v <= 1.0, "in [0, 1]", "driver and processing delay"),
         "jitter_s": Key(10e-6, float, lambda v: 0 <= v <= 1.0, "in [0, 1]", "random extra delay (see bus.channel)"),

@@ -212,8 +212,9 @@ def test_lockstep_link_carries_frames_on_python_can() -> None:
         t = link.next_event_time()
         assert link.advance(t - 1e-9) == [] and link.recv("controller") is None
         (d,) = link.advance(t)
-        msg = link.recv("controller")
-        assert msg is not None and msg.timestamp == t == d.message.timestamp and msg.is_rx
+        msg = d.msg  # as the controller's python-can bus handed it over
+        assert msg.channel == link.channel_name and msg.timestamp == t and msg.is_rx
+        assert link.recv("controller") is None  # advance() read it off the receiving bus
         assert erx.unpack(msg.data) == RX_OK and erx.phi == pytest.approx(0.2, abs=1e-3)
         assert link.recv("plant") is None and other.recv("controller") is None  # no echo, no cross-talk
     link.shutdown()  # a second shutdown is harmless

@@ -50,11 +50,12 @@ def test_paper_json_has_every_cell_of_tables_2_and_3_for_the_three_conditions(re
 
 
 def test_conditions_1_and_2_agree(reproduced):
-    """Table 2 runs have the same controller structure in both conditions; the ideal rig's loop delay (about
-    1e-4 s: 10 kHz sampling, 50 us controller phase, force held 100 us) against closed-loop time constants of
-    0.3 s and more gives trajectory differences of about 1e-3 of their size, so 2% on each cell (a settling
-    time is a threshold crossing: the most sensitive). With an observer, the firmware also estimates x_dot
-    (the paper's model has it exact), so only the start-up peak error is compared: 5%."""
+    """Each ideal-rig run against condition 1 of the same structure (with an observer: x_dot from a HOICD on
+    x, as the firmware). The rig's loop delay is about 1e-4 s (10 kHz sampling, 50 us controller phase, force
+    held 100 us): against closed-loop time constants of 0.3 s and observer time constants of 3-10 ms the
+    trajectories differ by at most about 1e-3 rad and 1.7e-3 m (a 0.04 N force step adds drift in the observer
+    runs), so 2e-3 along the trajectory and 2% on each figure (a settling time is a threshold crossing: the
+    most sensitive)."""
     _, _, doc = reproduced
     agreement = doc["agreement_paper_vs_ideal_rig"]
     assert agreement["agree"] is True
@@ -64,13 +65,16 @@ def test_conditions_1_and_2_agree(reproduced):
             for col in TABLE2_COLUMNS:
                 a, b = p[row][group][col]["ours"], i[row][group][col]["ours"]
                 assert b == pytest.approx(a, rel=0.02), (row, group, col)
-    p, i = doc["table3"]["conditions"]["paper"], doc["table3"]["conditions"]["ideal_rig"]
-    for row in ("The maximum error (high-order)", "The maximum error (extended)"):
-        for col in TABLE3_COLUMNS:
-            assert i[row][col]["ours"] == pytest.approx(p[row][col]["ours"], rel=0.05), (row, col)
+    like, rig = doc["metrics_paper_hoicd_x_dot"], doc["metrics"]["ideal_rig"]
+    for exp in ("observers", "observers_disturbed"):
+        for obs in ("hoicd", "eso"):
+            for key in ("rms_error", "max_error", "response_s", "settling_time_x_s", "settling_time_phi_s",
+                        "overshoot_x_m", "undershoot_phi_rad"):
+                assert rig[exp][obs][key] == pytest.approx(like[exp][obs][key], rel=0.02), (exp, obs, key)
+            # the ideal rig's force limit stays out of reach of what the observers ask for at start-up
+            assert rig[exp][obs]["peak_abs_u_n"] < agreement["runs"][f"{exp}/{obs}"]["u_max_rig_n"]
     for name, run in agreement["runs"].items():
-        if name.startswith("controllers/"):
-            assert run["max_abs_phi_rad"] <= 2e-3 and run["max_abs_x_m"] <= 2e-3, name
+        assert run["max_abs_phi_rad"] <= 2e-3 and run["max_abs_x_m"] <= 2e-3, name
 
 
 def test_claims_in_json_are_computed_from_the_metrics(reproduced):

@@ -60,3 +60,29 @@ def test_ctrl_c_mid_run_leaves_readable_files(fmu_path, tmp_path):
     res = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(out / "recording.rrd")],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
+
+
+def test_realtime_run_on_a_configured_bus_puts_both_nodes_on_it(fmu_path, tmp_path):
+    """run.mode=realtime with a bus channel: frames go through python-can as on vcan0, wall-clock stamped."""
+    from hil.master import run_scenario
+
+    sc = load_scenario(None, ["run.mode=realtime", "run.duration_s=2", "run.progress=false",
+                              "bus.interface=virtual", "bus.channel=rt-test"])
+    r = run_scenario(sc, tmp_path, fmu_path=fmu_path)
+    m = r.metrics
+    assert m["controller_ticks"] == 2000 and not m["fell"]
+    assert m["frames_delivered"] >= 0.99 * m["frames_sent"] and 0.15 < m["bus_load"] < 0.25
+    assert 0.0 <= m["latency_mean_s"] < 1e-3  # the virtual bus is immediate; the loop picks frames up at events
+    with can.BLFReader(str(tmp_path / "can.blf")) as reader:
+        frames = list(reader)
+    assert len(frames) > 3000 and frames[0].timestamp > 1e9  # epoch seconds, not simulation time
+    assert {f.arbitration_id for f in frames if f.is_rx} == {0x100}
+
+
+def test_fault_injection_is_refused_on_a_real_bus(fmu_path):
+    from hil.errors import ConfigError
+    from hil.master import run_scenario
+
+    sc = load_scenario(None, ["run.mode=realtime", "bus.channel=rt-test2", "bus.drop_rate=0.1"])
+    with pytest.raises(ConfigError, match="'bus.drop_rate' .* needs the channel model"):
+        run_scenario(sc, None, fmu_path=fmu_path)

@@ -44,6 +44,7 @@ def test_overrides_parse_values_and_bare_words():
     ("run.duration_s=fast", r"'run.duration_s' must be float, got 'fast'"),
     ("plant.m_p=0", r"'plant.m_p' must be > 0, got 0.0"),
     ("bus.latency_s", r"--set expects section.key=value"),
+    ("bus.interface=usb2can9", r"'bus.interface' must be a python-can interface name, got 'usb2can9'"),
 ])
 def test_bad_input_is_refused_naming_key_and_value(item, pattern):
     with pytest.raises(ConfigError, match=pattern) as info:
