@@ -322,6 +322,6 @@ def _progress_bar(total: float) -> Any:
     except ImportError:  # pragma: no cover
         return None
     return tqdm(total=total, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}]",
-                leave=False)
+                leave=True)
 
 
