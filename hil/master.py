@@ -83,7 +83,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     """
     from hil import outputs
 
-    wall0 = time.perf_counter()
+    setup0 = time.perf_counter()
     rig = Rig(scenario, fmu_path=fmu_path)  # everything that can refuse the scenario, before any file exists
     log = None
     try:
@@ -101,6 +101,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     buffers = RunBuffers()
     loop = _Loop(rig, buffers, log, progress=progress)
     interrupted = False
+    wall0 = time.perf_counter()
     try:
         with _collector_paused():
             loop.run()
@@ -114,6 +115,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     wall = time.perf_counter() - wall0
     arrays = buffers.arrays()
     metrics = outputs.compute_metrics(scenario, arrays, rig_stats, wall_time_s=wall, interrupted=interrupted)
+    metrics["setup_time_s"] = wall0 - setup0
     with _sigint_deferred() as late_interrupt:  # a second Ctrl-C must not leave half-written files
         files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record) \
             if out_dir is not None else []
