@@ -4,7 +4,9 @@ No bus, no sampling: the law sees the exact x and phi, either the exact phi_dot 
 observer's estimate xh2, and either the exact x_dot (``cart_velocity="exact"``, the paper's model) or the
 estimate of a second differentiator on x (``"hoicd"``, the firmware's structure: controller/firmware.py). The
 observer ODEs (controller.observers) are integrated with the plant by solve_ivp (RK45, rtol 1e-9,
-atol 1e-11). The run stops early if the pendulum falls (|phi| >= pi/2).
+atol 1e-11). A held (piecewise-constant) disturbance is integrated hold by hold, so that no step straddles a
+jump; any other d(t) limits the step to the sample interval. The run stops early if the pendulum falls
+(|phi| >= pi/2).
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
                          phi0: float = math.pi / 9, x0: float = 0.0, duration: float = 10.0,
                          d_fn: Callable[[float], float] | None = None, params=None,
                          observer_init: str = "zero", sample_dt: float = 1e-3,
-                         cart_velocity: str = "exact") -> dict[str, np.ndarray]:
+                         cart_velocity: str = "exact", d_hold_s: float | None = None) -> dict[str, np.ndarray]:
     """Simulate the closed loop from [x0, 0, phi0, 0] and sample it every `sample_dt`.
 
     Parameters
@@ -33,6 +35,8 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
     law, observer : one of controller.laws.LAWS / OBSERVERS.
     gains : a gains document; default ``cached_design()`` for `params`.
     d_fn : disturbance force d(t) in N (added by the reference plant); None for none.
+    d_hold_s : hold time of a piecewise-constant `d_fn` (constant on [k h, (k+1) h)); default
+        ``d_fn.sample_s`` when it has one (hil.disturbance.HeldSignal), else `d_fn` is taken as continuous.
     params : PlantParams of the simulated plant (default the paper's values).
     observer_init : "zero" (the paper: xh = 0) or "measured" (xh1 = phi0, the rest 0); also the start of the
         cart-velocity differentiator (xh1 = x0).
@@ -55,6 +59,10 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
         raise ConfigError(f"cart_velocity must be one of {', '.join(CART_VELOCITIES)}, got {cart_velocity!r}")
     if not (duration > 0 and sample_dt > 0):
         raise ConfigError(f"duration and sample_dt must be positive, got {duration!r}, {sample_dt!r}")
+    if d_hold_s is None and d_fn is not None:
+        d_hold_s = getattr(d_fn, "sample_s", None)
+    if d_hold_s is not None and not (math.isfinite(d_hold_s) and d_hold_s > 0):
+        raise ConfigError(f"d_hold_s must be positive, got {d_hold_s!r}")
     p = params or reference.PlantParams()
     if gains is None:
         from controller.design import DesignConfig, cached_design
@@ -63,7 +71,8 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
     u_of = make_law(law, gains)
     gp = gains["plant"]
     m_p, m_c, l = gp["m_p"], gp["m_c"], gp["l"]
-    d_of = d_fn or (lambda t: 0.0)
+    d_now = [0.0]  # the held disturbance of the current segment
+    d_of = d_fn if d_fn is not None and d_hold_s is None else (lambda t: d_now[0])
 
     # State: plant [x, x_dot, phi, phi_dot], then the phi observer (3), then the x differentiator (3).
     iv = 4 + (3 if observer != "none" else 0)  # first state of the x differentiator
@@ -94,12 +103,38 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
     if cart_velocity == "hoicd":
         s0 += [x0 if observer_init == "measured" else 0.0, 0.0, 0.0]
     t_eval = np.arange(0.0, duration + sample_dt / 2, sample_dt)
-    sol = solve_ivp(rhs, (0.0, float(t_eval[-1])), s0, t_eval=t_eval, rtol=1e-9, atol=1e-11, events=fallen,
-                    max_step=sample_dt if d_fn is not None else np.inf)
-    y = sol.y
+    t_end = float(t_eval[-1])
+    if d_fn is None or d_hold_s is None:
+        bounds = np.array([0.0, t_end])
+    else:  # restart at every hold boundary: each segment's right-hand side is smooth
+        bounds = np.append(np.arange(0.0, t_end - d_hold_s * 1e-6, d_hold_s), t_end)
+    max_step = sample_dt if d_fn is not None and d_hold_s is None else np.inf
+    # Each output time goes to the segment it starts in (the last segment keeps the end point); every segment
+    # also evaluates its end, the next one's initial state.
+    seg_of = np.minimum(np.searchsorted(bounds, t_eval + 1e-9 * sample_dt, side="right") - 1, len(bounds) - 2)
+    ts, ys, fell = [], [], False
+    state = s0
+    for k in range(len(bounds) - 1):
+        t0, t1 = float(bounds[k]), float(bounds[k + 1])
+        if d_fn is not None and d_hold_s is not None:
+            d_now[0] = float(d_fn(0.5 * (t0 + t1)))
+        pts = np.clip(t_eval[seg_of == k], t0, t1)
+        last = k == len(bounds) - 2
+        sol = solve_ivp(rhs, (t0, t1), state, t_eval=pts if last else np.append(pts, t1), rtol=1e-9, atol=1e-11,
+                        events=fallen, max_step=max_step)
+        if sol.status == 1 or last:
+            ts.append(sol.t)
+            ys.append(sol.y)
+            fell = sol.status == 1
+            break
+        ts.append(sol.t[:-1])
+        ys.append(sol.y[:, :-1])
+        state = sol.y[:, -1]
+    t = np.concatenate(ts)
+    y = np.concatenate(ys, axis=1)
     u_est = np.array([control(y[:, i]) for i in range(y.shape[1])]).reshape(-1, 3)
-    return {"t": sol.t, "x": y[0], "x_dot": y[1], "x_dot_hat": u_est[:, 2], "phi": y[2], "phi_dot": y[3],
-            "phi_dot_hat": u_est[:, 1], "u": u_est[:, 0], "fell": np.array(sol.status == 1)}
+    return {"t": t, "x": y[0], "x_dot": y[1], "x_dot_hat": u_est[:, 2], "phi": y[2], "phi_dot": y[3],
+            "phi_dot_hat": u_est[:, 1], "u": u_est[:, 0], "fell": np.array(fell)}
 
 
 def stabilizes(law: str, phi0: float, *, gains: dict[str, Any] | None = None, duration: float = 20.0,
