@@ -62,11 +62,14 @@ def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
     """(kind, function, args) of every run, heaviest first so that two workers finish together."""
     d = settings["duration_s"]
     tasks: list[tuple[str, Callable, tuple]] = []
+    disturbed = runs.EXPERIMENTS["observers_disturbed"]  # the reference's slowest runs (about 5 s each)
+    tasks += [("case", runs.run_and_measure, (cond, case, d)) for cond in ("paper", runs.LIKE_FIRMWARE)
+              for case in disturbed]
     for cond in ("ideal_rig", "paper", "realistic_rig"):
-        for cases in runs.EXPERIMENTS.values():
-            tasks += [("case", runs.run_and_measure, (cond, case, d)) for case in cases]
-    for exp in ("observers_disturbed", "observers"):
-        tasks += [("case", runs.run_and_measure, (runs.LIKE_FIRMWARE, case, d)) for case in runs.EXPERIMENTS[exp]]
+        for exp, cases in runs.EXPERIMENTS.items():
+            if not (cond == "paper" and exp == "observers_disturbed"):
+                tasks += [("case", runs.run_and_measure, (cond, case, d)) for case in cases]
+    tasks += [("case", runs.run_and_measure, (runs.LIKE_FIRMWARE, case, d)) for case in runs.EXPERIMENTS["observers"]]
     for law, observer in SWEPT:
         for key in ("bus.latency_s", "sensor.encoder_cpr"):
             tasks.append(("sweep", runs.stability_limit, (law, key, settings[key], d, observer)))
