@@ -120,6 +120,16 @@ def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def _stabilised_text() -> str:
+    from controller.metrics import SETTLED_PHI_RAD, STABLE_PHI_RAD, STABLE_WINDOW_S
+    from hil.paper_tables import STABLE_X_M
+
+    return (f"over the last {STABLE_WINDOW_S:g} s |phi| <= {STABLE_PHI_RAD:g} rad, and either <= "
+            f"{SETTLED_PHI_RAD:g} rad or with a smaller peak than over the {STABLE_WINDOW_S:g} s before, as in "
+            f"metrics.json (`controller.metrics.is_stabilized`), and |x| <= {STABLE_X_M:g} m: the paper's "
+            "controllers regulate the cart to x_d = 0, so a cart running away has not been stabilised")
+
+
 def _defaults_text() -> str:
     from hil.scenario import load_scenario
 
@@ -193,7 +203,8 @@ def render_report(results: Mapping[str, Any]) -> str:
         *results["realistic_text"],
         "",
         "Stability limits on the realistic rig (everything else at its default; without an observer the firmware "
-        "uses backward differences of the encoders, so a coarse encoder becomes a noisy velocity; stabilised = over the last 2 s |phi| < 0.05 rad and |x| < 1 m). Latency is added to "
+        "uses backward differences of the encoders, so a coarse encoder becomes a noisy velocity; stabilised: "
+        + _stabilised_text() + "). Latency is added to "
         "every frame in each direction, so the loop delay grows by twice the value; bisection over a grid, "
         "assuming a single transition from stable to unstable:",
         "",

@@ -130,10 +130,10 @@ def run_and_measure(condition: str, case: Case, duration_s: float) -> tuple[str,
 
 def stabilises(law: str, duration_s: float, observer: str = "none", **overrides: Any) -> bool:
     """Whether ``law`` with ``observer`` ("none": backward differences) stabilises from pi/9 on the realistic rig."""
-    from hil.paper_tables import is_stabilized
+    from hil.paper_tables import stabilized
 
     case = Case("sweep", law, law, observer)
-    return is_stabilized(run_case("realistic_rig", case, duration_s, **overrides))
+    return stabilized(run_case("realistic_rig", case, duration_s, **overrides))
 
 
 def stability_limit(law: str, key: str, candidates: tuple[float, ...] | list[float], duration_s: float,

@@ -52,9 +52,10 @@ PAPER_TABLE3: dict[str, dict[str, float | None]] = {
 SETTLING_BAND = 0.02  # 2% of the largest absolute deviation, as ARCHITECTURE.md defines settling
 RESPONSE_BAND = 0.05  # observer converged: |error| within 5% of the peak |phi_dot| ...
 RESPONSE_DWELL_S = 0.1  # ... and staying there this long (quantisation noise allows no "for ever")
-STABLE_TAIL_S = 2.0  # stabilised: over the last 2 s of the run ...
-STABLE_PHI_RAD = 0.05  # ... |phi| below about 3 degrees ...
-STABLE_X_M = 1.0  # ... and the cart within 1 m of the origin
+ERROR_TAIL_S = 2.0  # the observer error floor: RMS over the last 2 s, once the start-up transient is over
+# Stabilised: controller.metrics.is_stabilized (as metrics.json), and the cart within 1 m of the origin over
+# the final window: the paper's controllers regulate x_d to 0, so a cart running away has not been stabilised.
+STABLE_X_M = 1.0
 
 
 def response_time(t: np.ndarray, error: np.ndarray, threshold: float,
@@ -73,13 +74,11 @@ def response_time(t: np.ndarray, error: np.ndarray, threshold: float,
     return float(t[ok[0]]) if len(ok) else None
 
 
-def is_stabilized(trace: Mapping[str, np.ndarray]) -> bool:
-    """Finite and, over the last ``STABLE_TAIL_S``, ``|phi| < STABLE_PHI_RAD`` and ``|x| < STABLE_X_M``."""
-    t, phi, x = trace["t"], trace["phi"], trace["x"]
-    if not (np.all(np.isfinite(phi)) and np.all(np.isfinite(x))):
-        return False
-    tail = t >= t[-1] - STABLE_TAIL_S
-    return bool(np.max(np.abs(phi[tail])) < STABLE_PHI_RAD and np.max(np.abs(x[tail])) < STABLE_X_M)
+def stabilized(trace: Mapping[str, np.ndarray]) -> bool:
+    """:func:`controller.metrics.is_stabilized` of a trace, with the cart bound ``STABLE_X_M``."""
+    from controller.metrics import is_stabilized
+
+    return is_stabilized(trace["t"], trace["phi"], trace["x"], x_bound=STABLE_X_M)
 
 
 def case_metrics(trace: Mapping[str, np.ndarray]) -> dict[str, float | bool | None]:
@@ -93,7 +92,7 @@ def case_metrics(trace: Mapping[str, np.ndarray]) -> dict[str, float | bool | No
 
     t, x, phi = trace["t"], trace["x"], trace["phi"]
     out: dict[str, float | bool | None] = {
-        "stabilized": is_stabilized(trace),
+        "stabilized": stabilized(trace),
         "settling_time_x_s": settling_time(t, x, band=SETTLING_BAND),
         "settling_time_phi_s": settling_time(t, phi, band=SETTLING_BAND),
         "settling_time_x_5pct_s": settling_time(t, x, band=0.05),
@@ -107,7 +106,7 @@ def case_metrics(trace: Mapping[str, np.ndarray]) -> dict[str, float | bool | No
     if hat is not None and np.all(np.isfinite(hat)) and np.any(hat != trace["phi_dot"]):
         err = hat - trace["phi_dot"]
         later = t > 0.0  # at t = 0 both start at zero: the error is exactly 0 there
-        tail = t >= t[-1] - STABLE_TAIL_S
+        tail = t >= t[-1] - ERROR_TAIL_S
         out.update(
             rms_error=float(np.sqrt(np.mean(err ** 2))),
             max_error=float(np.max(np.abs(err))),

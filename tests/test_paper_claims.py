@@ -9,7 +9,7 @@ import pytest
 
 from hil.paper_claims import CLAIMS, evaluate
 from hil.paper_tables import (PAPER_TABLE2, PAPER_TABLE3, TABLE2_COLUMNS, TABLE2_GROUPS, TABLE2_ROWS,
-                              TABLE3_COLUMNS, TABLE3_ROWS, case_metrics, is_stabilized, response_time, table2,
+                              TABLE3_COLUMNS, TABLE3_ROWS, case_metrics, response_time, stabilized, table2,
                               table3)
 
 
@@ -133,7 +133,8 @@ def test_case_metrics_of_a_decaying_oscillation():
     trace["phi_dot_hat"] = trace["phi_dot"] + 0.1
     m = case_metrics(trace)
     assert m["rms_error"] == pytest.approx(0.1) and m["max_error"] == pytest.approx(0.1)
-    assert not is_stabilized({**trace, "phi": phi + 0.1})
+    assert not stabilized({**trace, "phi": phi + 0.1})
+    assert not stabilized({**trace, "x": trace["x"] + 1.5})  # the cart off by 1.5 m at the end
 
 
 def test_report_and_json_follow_the_results(tmp_path):
