@@ -11,8 +11,6 @@ from hil.recorder import RunBuffers, write_metrics, write_rerun, write_trace
 from hil.scenario import Scenario
 
 FELL_RAD = math.pi / 2        # the pendulum has fallen past horizontal
-STABLE_PHI_RAD = 0.05         # |phi| bound over the final window for "stabilized"
-FINAL_WINDOW_S = 1.0
 
 
 class _TimedLog:
@@ -33,17 +31,6 @@ class _TimedLog:
         self.writer.stop()
 
 
-def is_stabilized(t: np.ndarray, phi: np.ndarray) -> bool:
-    """Upright and not diverging at the end: over the last second |phi| stays below STABLE_PHI_RAD, and either
-    below 0.01 rad or with a smaller peak than over the second before (a growing oscillation is not stable)."""
-    final = t > t[-1] - FINAL_WINDOW_S
-    before = (t > t[-1] - 2 * FINAL_WINDOW_S) & ~final
-    peak = float(np.max(np.abs(phi[final])))
-    if peak > STABLE_PHI_RAD:
-        return False
-    return peak <= 0.01 or (bool(before.any()) and peak < float(np.max(np.abs(phi[before]))))
-
-
 def open_can_log(sc: Scenario, out_dir: Path) -> Any:
     from bus.canlog import CanLogWriter
 
@@ -54,7 +41,7 @@ def open_can_log(sc: Scenario, out_dir: Path) -> Any:
 def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str, Any], *,
                     wall_time_s: float, interrupted: bool) -> dict[str, Any]:
     """metrics.json: the keys of ARCHITECTURE.md, SI units; settling with the 2% band of controller.metrics."""
-    from controller.metrics import overshoot, settling_time, undershoot
+    from controller.metrics import is_stabilized, overshoot, settling_time, undershoot
 
     t, x, phi = a["t"], a["x"], a["phi"]
     n = t.size
