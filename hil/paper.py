@@ -46,10 +46,14 @@ def _sweep_name(law: str, observer: str) -> str:
 
 
 def _paper_g98(case: runs.Case, duration_s: float) -> tuple[str, dict]:
-    """The text's g = 9.8 (plant and design) for the LQR case of Table 2, under condition 1."""
+    """The text's g = 9.8 (plant and design) for the LQR case of Table 2, under condition 1, and its LQR gain."""
+    from controller.design import DesignConfig, cached_design
     from plant_fmu.reference import PlantParams
 
-    return "g_9_8", case_metrics(runs.run_case("paper", case, duration_s, params=PlantParams(g=9.8)))
+    params = PlantParams(g=9.8)
+    m = case_metrics(runs.run_case("paper", case, duration_s, params=params))
+    m["lqr_K"] = [float(v) for v in cached_design(DesignConfig(params=params))["lqr"]["K"]]
+    return "g_9_8", m
 
 
 def _paper_measured_init(case: runs.Case, duration_s: float) -> tuple[str, dict]:

@@ -39,7 +39,10 @@ def _all(parts: list[tuple[bool | None, str]]) -> tuple[bool | None, str]:
 def _less(a: float | None, b: float | None, what: str) -> tuple[bool | None, str]:
     if a is None or b is None:
         return None, f"{what}: {_fmt(a)} vs {_fmt(b)}"
-    return a < b, f"{what}: {_fmt(a)} {'<' if a < b else '>='} {_fmt(b)}"
+    text = f"{what}: {_fmt(a)} {'<' if a < b else '>='} {_fmt(b)}"
+    if _fmt(a) == _fmt(b) and a != b and a != 0:  # equal to 4 digits: say by how little they differ
+        text += f" (differ by {(b - a) / abs(a):+.1e} relative)"
+    return a < b, text
 
 
 def _integrated_fastest(signal: str) -> Callable[[Metrics], tuple[bool | None, str]]:

@@ -97,10 +97,11 @@ def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
              "for comparison: vs exact x_dot, phi (rad) / x (m) |", "|---" * 8 + "|"]
     for name, a in agr["runs"].items():
         ex = a.get("exact_x_dot")
-        vs_exact = f"{_num(ex['max_abs_phi_rad'])} / {_num(ex['max_abs_x_m'])}" if ex else "(same run)"
-        lines.append(f"| {name} | {a['reference']} | {_num(a['max_abs_phi_rad'])} | {_num(a['max_abs_x_m'])} | "
-                     f"{_pct(a['max_rel_cell'])} ({a['worst_cell']}) | {_num(a['peak_abs_u_n_reference'])} / "
-                     f"{_num(a['peak_abs_u_n_rig'])} / {_num(a['u_max_rig_n'])} | {a['within']} | {vs_exact} |")
+        vs_exact = f"{ex['max_abs_phi_rad']:.2e} / {ex['max_abs_x_m']:.2e}" if ex else "(same run)"
+        rel = "n/a" if a["max_rel_cell"] is None else f"{100 * a['max_rel_cell']:.2g}% ({a['worst_cell']})"
+        lines.append(f"| {name} | {a['reference']} | {a['max_abs_phi_rad']:.2e} | {a['max_abs_x_m']:.2e} | {rel} | "
+                     f"{a['peak_abs_u_n_reference']:.0f} / {a['peak_abs_u_n_rig']:.0f} / {a['u_max_rig_n']:.0f} | "
+                     f"{a['within']} | {vs_exact} |")
     tol = agr["tolerances"]
     lines += ["", "Each rig run is compared with condition 1 of the same structure. Table 2 runs: condition 1 "
               "itself (exact states against backward differences at 10 kHz). Observer runs: the firmware also "
@@ -118,6 +119,11 @@ def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
               "why the observer runs differ more; a settling time, a threshold crossing, is the most sensitive "
               f"figure. Verdict: **{'agree' if agr['agree'] else 'DISAGREE'}**."]
     return lines
+
+
+def _observer_force(results: Mapping[str, Any]) -> float:
+    m = results["metrics"]["paper"]
+    return max(float(m[e][o]["peak_abs_u_n"]) for e in ("observers", "observers_disturbed") for o in ("hoicd", "eso"))
 
 
 def _stabilised_text() -> str:
@@ -154,19 +160,20 @@ def render_report(results: Mapping[str, Any]) -> str:
         "",
         "Conditions:",
         "",
-        "1. **paper**: continuous-time plant and controller with exact states, observers integrated with the "
-        f"plant (`controller.simulate`, RK45, rtol 1e-9), sampled every {s['reference_dt'] * 1e3:g} ms. The "
-        "law gets the exact x_dot, as in the paper's model: every table, figure and claim below uses this "
-        "variant. Only the check of condition 2 also runs the observer cases with x_dot estimated as the "
-        "firmware does (a HOICD on x).",
+        "1. **paper**: the continuous-time plant and controller (`controller.simulate`, RK45, rtol 1e-9, "
+        f"sampled every {s['reference_dt'] * 1e3:g} ms). The law gets the exact x, x_dot and phi, and phi_dot "
+        "either exact (Table 2) or from the observer, whose equations are integrated with the plant (Table 3). "
+        "This is the paper's model: every table, figure and claim below uses it. Only the check of condition "
+        "2 also runs the observer cases with x_dot estimated as the firmware does (a HOICD on x).",
         "2. **ideal rig**: the full HIL rig (FMU, I/O board, CAN codec and channel, firmware) with "
         + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_overrides"].items()) + "; in runs with an observer "
         + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_observer_force"].items())
-        + " (the observers started at zero ask for up to about 1200 N; the paper's model has no limit).",
+        + f" (the observers started at zero ask for up to {_observer_force(results):.0f} N under condition 1, "
+        "and the paper's model has no limit).",
         "3. **realistic rig**: the default scenario (" + _defaults_text() + ").",
         "",
-        "In Table 2 runs the firmware has no observer: condition 1 uses the exact phi_dot, the rigs a backward "
-        "difference of the measured angle (the firmware's `none`). Disturbance (Table 3, column 2): "
+        "In Table 2 runs the firmware has no observer: condition 1 uses the exact phi_dot and x_dot, the rigs "
+        "backward differences of the measured angle and cart position (the firmware's `none`). Disturbance (Table 3, column 2): "
         f"band-limited white noise of noise power {s['noise_power']} N^2 s added to the cart force (input d of "
         f"the FMU), held for {s['noise_sample_s'] * 1e3:g} ms (Simulink convention: variance = power / sample "
         f"time, so a standard deviation of {(s['noise_power'] / s['noise_sample_s']) ** 0.5:.3g} N), seed "
@@ -175,14 +182,17 @@ def render_report(results: Mapping[str, Any]) -> str:
         "",
         "## Table 2: controllers (Fig. 2)",
         "",
+        "Condition 1 with exact states. After each condition's value, its relative difference from the "
+        "paper's, (ours - paper) / |paper|.",
+        "",
         *_table2_lines(results["tables"]["table2"]),
         "",
         "## Table 3: observers (Fig. 3-7)",
         "",
-        "RMS, maximum and minimum of |phi_dot_hat - phi_dot| over the run (minimum over t > 0: at t = 0 both are "
-        "zero). The response time is ours: the first time after the error's peak from which the error stays "
+        "RMS, maximum and minimum of |phi_dot_hat - phi_dot| (rad/s) over the run (minimum over t > 0: at t = 0 "
+        "both are zero). The response time is ours: the first time after the error's peak from which the error stays "
         f"within {100 * s['response_band']:g}% of the peak |phi_dot| for {s['response_dwell_s']:g} s; the "
-        "paper gives 0.4 s and 0.08 s in its text.",
+        "paper gives 0.4 s and 0.08 s in its text. Condition 1 with the exact x_dot; differences as in Table 2.",
         "",
         *_table3_lines(results["tables"]["table3"]),
         "",

@@ -148,3 +148,18 @@ def test_report_and_json_follow_the_results(tmp_path):
     before = "\n".join(_claims_lines(evaluate({c: m for c in conds})))
     after = "\n".join(_claims_lines(evaluate({c: swapped for c in conds})))
     assert "not confirmed" not in before and "not confirmed" in after
+
+
+def test_observer_start_text_is_computed_from_the_reductions():
+    from hil.paper_explain import _observer_init_text
+
+    ref = {"observers": {"hoicd": {"rms_error": 1.0, "max_error": 10.0}, "eso": {"rms_error": 2.0, "max_error": 50.0}}}
+    big = {"measured_init_hoicd": {"rms_error": 0.08, "max_error": 0.6},
+           "measured_init_eso": {"rms_error": 0.001, "max_error": 0.02}}
+    text = "\n".join(_observer_init_text(ref, big))
+    assert "peak error by 94% (hoicd) and 99.96% (eso)" in text and "RMS error by 92% and 99.95%" in text
+    assert "nearly all of each peak error" in text
+    small = {"measured_init_hoicd": {"rms_error": 0.9, "max_error": 8.0},
+             "measured_init_eso": {"rms_error": 1.0, "max_error": 20.0}}
+    text = "\n".join(_observer_init_text(ref, small))
+    assert "peak error by 20% (hoicd) and 60% (eso)" in text and "not mainly a start-up transient" in text
