@@ -264,7 +264,3 @@ def _check_consistency(v: dict[str, dict[str, Any]]) -> None:
         raise ConfigError(
             f"scenario key 'controller.timeout_s' ({v['controller']['timeout_s']!r}) must exceed "
             f"sensor.period_s ({v['sensor']['period_s']!r})")
-    if v["actuator"]["force_lsb_n"] * 32767 < v["actuator"]["u_max"]:
-        raise ConfigError(
-            f"scenario key 'actuator.u_max' ({v['actuator']['u_max']!r}) exceeds what ForceCommand can carry "
-            f"at actuator.force_lsb_n = {v['actuator']['force_lsb_n']!r} (16-bit signal)")

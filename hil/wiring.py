@@ -1,8 +1,11 @@
 """From a scenario to the pieces' own configuration objects (plant parameters, gains)."""
 from __future__ import annotations
 
+import math
+
 from typing import Any, Callable
 
+from hil.errors import ConfigError
 from hil.scenario import Scenario
 
 PLANT_PARAMETERS = ("m_p", "m_c", "l", "g", "b_cart", "b_pivot", "track_limit")
@@ -32,12 +35,32 @@ def gains_for(sc: Scenario) -> dict[str, Any]:
     return cached_design(DesignConfig(params=reference_params(sc)))
 
 
-def codec_config(sc: Scenario) -> Any:
-    """Frame scaling of a scenario (both nodes must agree on it, as on a real bus)."""
-    from bus.codec import CodecConfig
+MIN_CART_RANGE_M = 1.5  # the paper's runs reach about 0.95 m
 
-    return CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
-                       force_lsb_n=sc["actuator.force_lsb_n"])
+
+def codec_config(sc: Scenario) -> Any:
+    """Frame scaling of a scenario (both nodes must agree on it, as on a real bus).
+
+    The DBC fixes each signal's width, so a finer resolution shrinks its range: a scaling whose range does not
+    cover what the run needs is refused here, before anything runs, rather than saturating silently.
+    """
+    from bus.codec import CodecConfig, FrameLayout
+
+    cfg = CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
+                      force_lsb_n=sc["actuator.force_lsb_n"])
+    layout = FrameLayout.load(cfg)
+    needs = (
+        ("sensor.encoder_cpr", layout.encoder.signals["PhiAngle"], math.pi / 2, "rad", "+-pi/2 (a fallen pendulum)"),
+        ("sensor.cart_lsb_m", layout.encoder.signals["CartPosition"],
+         max(MIN_CART_RANGE_M, sc["plant.track_limit"]), "m", "the cart's travel"),
+        ("actuator.force_lsb_n", layout.force.signals["Force"], sc["actuator.u_max"], "N", "actuator.u_max"),
+    )
+    for key, signal, need, unit, what in needs:
+        reach = min(signal.maximum, -signal.minimum)
+        if reach < need:
+            raise ConfigError(f"scenario key '{key}' ({sc[key]!r}) leaves the {signal.bits}-bit {signal.name} signal "
+                              f"a range of +-{reach:.4g} {unit}, less than {what} ({need:.4g} {unit})")
+    return cfg
 
 
 def make_ioboard(sc: Scenario) -> Any:

@@ -64,3 +64,19 @@ def test_long_loss_bursts_trip_the_watchdog_and_the_firmware_safe_state(fmu_path
     assert m["frames_dropped"] >= 60
     assert m["watchdog_trips"] >= 1 and m["firmware"]["timeouts"] >= 1
     assert 2.0 in set(r.trace["state"].tolist())  # the firmware said SAFE
+
+
+@pytest.mark.parametrize("override, pattern", [
+    ("sensor.cart_lsb_m=1e-6", r"'sensor.cart_lsb_m' \(1e-06\) leaves the 20-bit CartPosition signal a range of "
+                               r"\+-0.5243 m, less than the cart's travel"),
+    ("sensor.encoder_cpr=4194304", r"'sensor.encoder_cpr' \(4194304\) leaves the 20-bit PhiAngle signal"),
+    ("actuator.force_lsb_n=0.001", r"'actuator.force_lsb_n' \(0.001\) leaves the 16-bit Force signal a range of "
+                                   r"\+-32.77 N, less than actuator.u_max"),
+])
+def test_a_scaling_the_frames_cannot_carry_is_refused(override, pattern):
+    from hil.errors import ConfigError
+    from hil.wiring import codec_config
+
+    with pytest.raises(ConfigError, match=pattern):
+        codec_config(load_scenario(None, [override]))
+    codec_config(load_scenario("ideal"))  # the ideal rig's fine scaling still fits
