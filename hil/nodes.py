@@ -37,9 +37,13 @@ class _Pacer:
         self.t0 = time.perf_counter() + phase_s
         self.k = 0
 
+    def next_deadline(self) -> float:
+        """perf_counter() time of the next tick."""
+        return self.t0 + self.k * self.period_s
+
     def wait(self) -> tuple[float, float]:
         """Wait for the next tick; returns (scheduled time since start, lateness)."""
-        deadline = self.t0 + self.k * self.period_s
+        deadline = self.next_deadline()
         remaining = deadline - time.perf_counter()
         if remaining > self.spin_s:
             time.sleep(remaining - self.spin_s)
@@ -71,18 +75,39 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, duration_s: float | None = 
     sent = received = 0
     with FmuPlant(fmu_path or build_fmu(), params=params, start=start) as plant:
         pacer = _Pacer(sc["sensor.period_s"], sc["run.spin_s"])
+        spin_s = sc["run.spin_s"]
+        disturbance = _disturbance(sc, end)
+        d = 0.0
+
+        def apply(msg: can.Message | None, t: float) -> None:
+            nonlocal received
+            if msg is None or msg.is_error_frame or msg.arbitration_id != io.force_id:
+                return
+            if t > plant.time:
+                plant.do_step(t - plant.time)
+            io.on_force_frame(bytes(msg.data), t)
+            plant.set_inputs(io.u_applied, d)
+            received += 1
+
         while not (stop is not None and stop.is_set()):
+            # Between sensor ticks, a command takes effect when it arrives (zero-order hold from then on),
+            # as on a motor driver; the last stretch before the tick is spun, not slept.
+            deadline = pacer.next_deadline()
+            while (remaining := deadline - time.perf_counter()) > spin_s:
+                msg = bus.recv(timeout=remaining - spin_s)
+                if msg is None:
+                    break
+                apply(msg, min(time.perf_counter() - pacer.t0, deadline - pacer.t0))
             t, late = pacer.wait()
             if t > end:
                 break
             res.lateness.append(late)
+            while (msg := bus.recv(0)) is not None:
+                apply(msg, t)
             if t > plant.time:
                 plant.do_step(t - plant.time)
-            while (msg := bus.recv(0)) is not None:
-                if msg.arbitration_id == io.force_id and not msg.is_error_frame:
-                    io.on_force_frame(bytes(msg.data), t)
-                    received += 1
-            plant.set_inputs(io.check_watchdog(t), 0.0)
+            d = disturbance(t)
+            plant.set_inputs(io.check_watchdog(t), d)
             x, x_dot, phi, phi_dot = plant.read()
             bus.send(can.Message(arbitration_id=io.encoder_id, data=io.sample(x, phi, False),
                                  is_extended_id=False))
@@ -93,6 +118,16 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, duration_s: float | None = 
     res.counters = {"frames_sent": sent, "frames_received": received, "frames_rejected": io.frames_rejected,
                     "watchdog_trips": io.watchdog_trips}
     return res
+
+
+def _disturbance(sc: Scenario, duration_s: float) -> Any:
+    """The scenario's disturbance force as a function of time (changes are applied at sensor ticks)."""
+    from hil.disturbance import HeldSignal, white_noise_samples
+
+    if sc["disturbance.kind"] != "white":
+        return lambda t: 0.0
+    step = sc["disturbance.sample_s"]
+    return HeldSignal(white_noise_samples(sc["disturbance.power"], step, duration_s, sc["run.seed"]), step)
 
 
 def run_controller_node(sc: Scenario, bus: can.BusABC, *, duration_s: float | None = None,
