@@ -9,6 +9,9 @@ In INIT and SAFE the command is 0 N with Mode = SAFE. On (re)entering RUN the ob
 the measurement, ``observer_init``). In RUN: observers, law, non-finite -> 0 N and a fault (observers
 restarted), saturation at +-u_max. Every tick returns the ForceCommand frame; every status_period_s the
 ControllerStatus frame too. Gains are turned into plain-float closures once; the tick uses no numpy.
+
+The cart velocity comes from the cart encoder through ``cart_velocity``: the differentiator (Hoicd on x),
+the backward difference, or "auto" (the differentiator with an observer, the difference without).
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ from hil.errors import ConfigError
 
 STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
 OBSERVER_INITS = ("zero", "measured")
+CART_VELOCITIES = ("auto", "hoicd", "difference")
 
 
 class Firmware:
@@ -42,18 +46,25 @@ class Firmware:
     clock : time source for frame arrival and ticks without `t` (default time.monotonic).
     status_period_s : period of the ControllerStatus heartbeat.
     observer_init : "zero" (the paper) or "measured" (xh1 = first measurement).
+    cart_velocity : how x_dot is estimated from the cart encoder: "hoicd" (the differentiator on x),
+        "difference" (backward difference) or "auto" (the differentiator when an observer is selected,
+        the backward difference when observer is "none").
     """
 
     def __init__(self, gains: dict[str, Any], *, law: str = "integrated", observer: str = "hoicd",
                  period_s: float = 1e-3, codec: CodecConfig | None = None, u_max: float = 100.0,
                  timeout_s: float = 0.02, rearm_frames: int = 10, clock: Callable[[], float] | None = None,
-                 status_period_s: float = 0.1, observer_init: str = "zero") -> None:
+                 status_period_s: float = 0.1, observer_init: str = "zero",
+                 cart_velocity: str = "auto") -> None:
         if law not in LAWS:
             raise ConfigError(f"controller.law must be one of {', '.join(LAWS)}, got {law!r}")
         if observer not in OBSERVERS:
             raise ConfigError(f"controller.observer must be one of {', '.join(OBSERVERS)}, got {observer!r}")
         if observer_init not in OBSERVER_INITS:
             raise ConfigError(f"observer_init must be one of {', '.join(OBSERVER_INITS)}, got {observer_init!r}")
+        if cart_velocity not in CART_VELOCITIES:
+            raise ConfigError(f"controller.cart_velocity must be one of {', '.join(CART_VELOCITIES)}, "
+                              f"got {cart_velocity!r}")
         for name, value in (("period_s", period_s), ("u_max", u_max), ("timeout_s", timeout_s),
                             ("status_period_s", status_period_s)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -64,6 +75,9 @@ class Firmware:
         self.law, self.observer, self.period_s = law, observer, float(period_s)
         self.u_max, self.timeout_s, self.rearm_frames = float(u_max), float(timeout_s), rearm_frames
         self.status_period_s, self.observer_init = float(status_period_s), observer_init
+        if cart_velocity == "auto":
+            cart_velocity = "hoicd" if observer != "none" else "difference"
+        self.cart_velocity = cart_velocity  # resolved: "hoicd" or "difference"
         self._clock = clock or time.monotonic
         self._law = make_law(law, gains)
         p = gains["plant"]
@@ -73,7 +87,7 @@ class Firmware:
             self._phi_obs = Eso(period_s, m_p=p["m_p"], m_c=p["m_c"], l=p["l"])
         else:
             self._phi_obs = BackwardDifference(period_s)
-        self._x_obs = Hoicd(period_s) if observer != "none" else BackwardDifference(period_s)
+        self._x_obs = Hoicd(period_s) if cart_velocity == "hoicd" else BackwardDifference(period_s)
         layout = FrameLayout.load(codec)
         self._enc_id, self._force_id, self._status_id = layout.encoder_id, layout.force_id, layout.status_id
         self._rx, self._force_tx, self._status_tx = EncoderRx(layout), ForceTx(layout), StatusTx(layout)

@@ -8,6 +8,7 @@ from bus.codec import MODE_RUN, MODE_SAFE, CodecConfig, EncoderTx, ForceRx, Fram
 from controller.design import design
 from controller.firmware import STATE_INIT, STATE_RUN, STATE_SAFE, Firmware
 from controller.laws import LAWS, OBSERVERS, make_law
+from controller.observers import Hoicd
 from hil.errors import ConfigError
 
 DT = 1e-3
@@ -174,3 +175,32 @@ def test_status_heartbeat(gains):
 def test_firmware_config_is_validated(gains, kwargs, field):
     with pytest.raises(ConfigError, match=field):
         Firmware(gains, **kwargs)
+
+
+@pytest.mark.parametrize("observer", OBSERVERS)
+@pytest.mark.parametrize("cart_velocity", ["auto", "hoicd", "difference"])
+def test_cart_velocity_option_selects_the_x_dot_estimator(gains, observer, cart_velocity):
+    codec, clock = CodecConfig(), Clock()
+    layout = FrameLayout.load(codec)
+    fw = Firmware(gains, observer=observer, clock=clock, cart_velocity=cart_velocity, u_max=300.0)
+    use_hoicd = cart_velocity == "hoicd" or (cart_velocity == "auto" and observer != "none")
+    assert fw.cart_velocity == ("hoicd" if use_hoicd else "difference")
+    ref = Hoicd(DT)
+    tx = EncoderTx(layout)
+    x_prev = None
+    for k in range(200):
+        clock.t = k * DT
+        phi, _, x, _ = trajectory(clock.t)
+        fw.receive(layout.encoder_id, tx.pack(phi, x))
+        fw.tick()
+        if use_hoicd:  # the same differentiator started at zero, fed the same quantised samples
+            assert fw.x_dot_hat == ref.update(fw.x_meas)
+        else:  # closed form of the backward difference
+            expected = 0.0 if x_prev is None else (fw.x_meas - x_prev) / DT
+            assert fw.x_dot_hat == pytest.approx(expected, rel=1e-12, abs=1e-12)
+        x_prev = fw.x_meas
+
+
+def test_cart_velocity_is_validated(gains):
+    with pytest.raises(ConfigError, match="cart_velocity.*'kalman'"):
+        Firmware(gains, cart_velocity="kalman")
