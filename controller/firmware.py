@@ -5,8 +5,9 @@ the latest valid measurement with its arrival time. ``tick`` is the periodic tas
 
     INIT --first valid frame--> RUN --no valid frame for timeout_s--> SAFE --rearm_frames good in a row--> RUN
 
-In INIT and SAFE the command is 0 N with Mode = SAFE. On (re)entering RUN the observers restart (at zero or at
-the measurement, ``observer_init``). In RUN: observers, law, non-finite -> 0 N and a fault (observers
+In INIT and SAFE the command is 0 N with Mode = SAFE. On the first arm the observers start as
+``observer_init`` says (zero: the paper's start-up, or the measurement); on a re-arm after SAFE always at the
+measurement (xh1 = phi / x, derivatives 0), so that the command resumes at the law's value. In RUN: observers, law, non-finite -> 0 N and a fault (observers
 restarted), saturation at +-u_max. Every tick returns the ForceCommand frame; every status_period_s the
 ControllerStatus frame too. Gains are turned into plain-float closures once; the tick uses no numpy.
 
@@ -45,7 +46,7 @@ class Firmware:
     rearm_frames : consecutive good frames needed to leave SAFE.
     clock : time source for frame arrival and ticks without `t` (default time.monotonic).
     status_period_s : period of the ControllerStatus heartbeat.
-    observer_init : "zero" (the paper) or "measured" (xh1 = first measurement).
+    observer_init : "zero" (the paper) or "measured" (xh1 = first measurement); the first arm only.
     cart_velocity : how x_dot is estimated from the cart encoder: "hoicd" (the differentiator on x),
         "difference" (backward difference) or "auto" (the differentiator when an observer is selected,
         the backward difference when observer is "none").
@@ -118,9 +119,12 @@ class Firmware:
         elif status == RX_COUNTER_REPEAT or status == RX_COUNTER_SKIP:
             self.counter_errors += 1
 
-    def _arm(self) -> None:
-        y_phi = self.phi_meas if self.observer_init == "measured" else 0.0
-        y_x = self.x_meas if self.observer_init == "measured" else 0.0
+    def _arm(self, first: bool) -> None:
+        # observer_init="zero" is the paper's start-up only; a re-arm after SAFE starts the observers at the
+        # measurement, or the error x_meas - xh1 would kick the derivative estimates and the command to +-u_max
+        zero = first and self.observer_init == "zero"
+        y_phi = 0.0 if zero else self.phi_meas
+        y_x = 0.0 if zero else self.x_meas
         self._phi_obs.reset(y_phi)
         self._x_obs.reset(y_x)
         self.u_cmd = 0.0
@@ -141,10 +145,10 @@ class Firmware:
             self.timeouts += 1
             self._good_run = 0
         elif state == STATE_INIT and self.frames_ok > 0 and not stale:
-            self._arm()
+            self._arm(first=True)
             state = STATE_RUN
         elif state == STATE_SAFE and self._good_run >= self.rearm_frames and not stale:
-            self._arm()
+            self._arm(first=False)
             state = STATE_RUN
         if state == STATE_RUN:
             u = self._run()

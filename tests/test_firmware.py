@@ -204,3 +204,30 @@ def test_cart_velocity_option_selects_the_x_dot_estimator(gains, observer, cart_
 def test_cart_velocity_is_validated(gains):
     with pytest.raises(ConfigError, match="cart_velocity.*'kalman'"):
         Firmware(gains, cart_velocity="kalman")
+
+
+@pytest.mark.parametrize("observer", OBSERVERS)
+def test_rearm_after_safe_resumes_at_the_laws_value(gains, observer):
+    # the paper's start-up (observers at zero) applies to the first arm only; after SAFE the observers restart
+    # at the held measurement, so the command resumes at law(x, 0, phi, 0) instead of slamming to +-u_max
+    codec = CodecConfig()
+    layout = FrameLayout.load(codec)
+    tx = EncoderTx(layout)
+    fw = Firmware(gains, observer=observer, rearm_frames=5, timeout_s=0.02, observer_init="zero")
+    law = make_law("integrated", gains)
+    after = []
+    for k in range(1100):
+        t = k * DT
+        if not 800 <= k < 850:  # 50 ms without frames: SAFE
+            fw.receive(layout.encoder_id, tx.pack(0.05, 0.3), t)
+        was_safe = fw.state == STATE_SAFE
+        fw.tick(t)
+        if k >= 850:
+            after.append((fw.state, fw.u_cmd))
+        if k == 849:
+            assert was_safe and fw.timeouts == 1
+    assert fw.state == STATE_RUN and sum(s == STATE_RUN for s, _ in after) >= 240
+    ref = law(fw.x_meas, 0.0, fw.phi_meas, 0.0)  # about 6.8 N
+    # the ESO starts with f_hat = 0 while f = -b u, which moves phi_dot_hat for ~3 eps (measured 0.67 N peak)
+    tol = 1e-6 if observer != "eso" else 1.0
+    assert max(abs(u - ref) for s, u in after if s == STATE_RUN) <= tol
