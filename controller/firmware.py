@@ -5,10 +5,13 @@ the latest valid measurement with its arrival time. ``tick`` is the periodic tas
 
     INIT --first valid frame--> RUN --no valid frame for timeout_s--> SAFE --rearm_frames good in a row--> RUN
 
+"In a row" means no bad frame and no gap longer than timeout_s between them (a stale tick or a late frame
+restarts the count).
+
 In INIT and SAFE the command is 0 N with Mode = SAFE. On the first arm the observers start as
 ``observer_init`` says (zero: the paper's start-up, or the measurement); on a re-arm after SAFE always at the
-measurement (xh1 = phi / x, derivatives 0), so that the command resumes at the law's value. In RUN: observers, law, non-finite -> 0 N and a fault (observers
-restarted), saturation at +-u_max. Every tick returns the ForceCommand frame; every status_period_s the
+measurement (xh1 = phi / x, derivatives 0), so that the command resumes at the law's value. In RUN:
+observers, law, non-finite -> 0 N and a fault (observers restarted), saturation at +-u_max. Every tick returns the ForceCommand frame; every status_period_s the
 ControllerStatus frame too. Gains are turned into plain-float closures once; the tick uses no numpy.
 
 The cart velocity comes from the cart encoder through ``cart_velocity``: the differentiator (Hoicd on x),
@@ -43,7 +46,7 @@ class Firmware:
     codec : quantisation and counter settings shared with the plant side.
     u_max : output saturation, N.
     timeout_s : SAFE after this long without a valid encoder frame.
-    rearm_frames : consecutive good frames needed to leave SAFE.
+    rearm_frames : consecutive good frames needed to leave SAFE, with no gap longer than timeout_s between them.
     clock : time source for frame arrival and ticks without `t` (default time.monotonic).
     status_period_s : period of the ControllerStatus heartbeat.
     observer_init : "zero" (the paper) or "measured" (xh1 = first measurement); the first arm only.
@@ -108,7 +111,11 @@ class Firmware:
         status = self._rx.unpack(data)
         if status == RX_OK:
             self.phi_meas, self.x_meas = self._rx.phi, self._rx.x
-            self._t_valid = self._clock() if t is None else t
+            if t is None:
+                t = self._clock()
+            if t - self._t_valid > self.timeout_s + 1e-9:  # a gap longer than the timeout ends the run
+                self._good_run = 0
+            self._t_valid = t
             self.frames_ok += 1
             self._good_run += 1
             return
@@ -140,10 +147,11 @@ class Firmware:
         self._t_last_tick = t
         stale = t - self._t_valid > self.timeout_s + 1e-9  # tolerance: times are sums of float periods
         state = self.state
+        if stale:  # re-arming needs rearm_frames good frames with no silence longer than the timeout
+            self._good_run = 0
         if state == STATE_RUN and stale:
             self.state, state = STATE_SAFE, STATE_SAFE
             self.timeouts += 1
-            self._good_run = 0
         elif state == STATE_INIT and self.frames_ok > 0 and not stale:
             self._arm(first=True)
             state = STATE_RUN

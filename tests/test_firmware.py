@@ -231,3 +231,40 @@ def test_rearm_after_safe_resumes_at_the_laws_value(gains, observer):
     # the ESO starts with f_hat = 0 while f = -b u, which moves phi_dot_hat for ~3 eps (measured 0.67 N peak)
     tol = 1e-6 if observer != "eso" else 1.0
     assert max(abs(u - ref) for s, u in after if s == STATE_RUN) <= tol
+
+
+def _enter_safe(fw, layout, tx):
+    for k in range(50):
+        fw.receive(layout.encoder_id, tx.pack(0.01, 0.0), k * DT)
+        fw.tick(k * DT)
+    for k in range(50, 80):
+        fw.tick(k * DT)
+    assert fw.state == STATE_SAFE
+    return 80
+
+
+@pytest.mark.parametrize("ticking", [True, False], ids=["ticks-in-gap", "no-ticks-in-gap"])
+def test_rearm_needs_a_run_without_gaps(gains, ticking):
+    # 3 good frames, 267 ms of silence, 7 good frames is not a run of 10; 3 more frames complete one
+    layout = FrameLayout.load(CodecConfig())
+    tx = EncoderTx(layout)
+    fw = Firmware(gains, rearm_frames=10, timeout_s=0.02)
+    k = _enter_safe(fw, layout, tx)
+
+    def frames(n):
+        nonlocal k
+        states = []
+        for _ in range(n):
+            fw.receive(layout.encoder_id, tx.pack(0.01, 0.0), k * DT)
+            fw.tick(k * DT)
+            states.append(fw.state)
+            k += 1
+        return states
+
+    assert frames(3) == [STATE_SAFE] * 3
+    for _ in range(267):
+        if ticking:
+            fw.tick(k * DT)
+        k += 1
+    assert frames(7) == [STATE_SAFE] * 7
+    assert frames(3) == [STATE_SAFE] * 2 + [STATE_RUN]
