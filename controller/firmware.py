@@ -23,7 +23,7 @@ import math
 import time
 from typing import Any, Callable
 
-from bus.codec import (MODE_RUN, MODE_SAFE, RX_BAD_CRC, RX_COUNTER_REPEAT, RX_COUNTER_SKIP, RX_OK,
+from bus.codec import (MODE_RUN, MODE_SAFE, RX_BAD_CRC, RX_BAD_LENGTH, RX_COUNTER_REPEAT, RX_COUNTER_SKIP, RX_OK,
                        CodecConfig, EncoderRx, ForceTx, FrameLayout, StatusTx)
 from controller.design import validate_gains
 from controller.laws import LAWS, OBSERVERS, make_law
@@ -97,7 +97,7 @@ class Firmware:
         self._rx, self._force_tx, self._status_tx = EncoderRx(layout), ForceTx(layout), StatusTx(layout)
         self.state = STATE_INIT
         self.phi_meas = self.x_meas = self.phi_dot_hat = self.x_dot_hat = self.u_cmd = 0.0
-        self.crc_errors = self.counter_errors = self.timeouts = self.tick_overruns = 0
+        self.crc_errors = self.counter_errors = self.length_errors = self.timeouts = self.tick_overruns = 0
         self.frames_ok = self.frames_rejected = self.nonfinite_faults = 0
         self._t_valid = -math.inf
         self._good_run = 0
@@ -125,6 +125,8 @@ class Firmware:
             self.crc_errors += 1
         elif status == RX_COUNTER_REPEAT or status == RX_COUNTER_SKIP:
             self.counter_errors += 1
+        elif status == RX_BAD_LENGTH:
+            self.length_errors += 1
 
     def _arm(self, first: bool) -> None:
         # observer_init="zero" is the paper's start-up only; a re-arm after SAFE starts the observers at the

@@ -125,9 +125,11 @@ def test_bad_frames_counted_and_ignored(gains):
     tx.pack(0.2, 0.0)  # lost frame: the next one skips a counter value
     fw.receive(layout.encoder_id, tx.pack(0.25, 0.0))
     assert fw.counter_errors == 2 and fw.phi_meas == phi0
+    assert fw.length_errors == 0
     fw.receive(layout.encoder_id, good[:5])  # wrong length
+    assert fw.length_errors == 1 and fw.crc_errors == 1 and fw.counter_errors == 2
     fw.receive(0x7FF, good)  # someone else's frame: not ours, not counted
-    assert fw.frames_ok == 1 and fw.frames_rejected == 4
+    assert fw.frames_ok == 1 and fw.frames_rejected == 4 and fw.length_errors == 1
     fw.receive(layout.encoder_id, tx.pack(0.05, 0.0))
     assert fw.frames_ok == 2 and abs(fw.phi_meas - 0.05) < 1e-3
 
