@@ -99,6 +99,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "burst_length": Key(5, int, lambda v: v >= 1, ">= 1", "frames lost per burst"),
         "bit_error_rate": Key(0.0, float, _unit, "in [0, 1]", "frames hit by a wire bit error (retransmitted)"),
         "payload_fault_rate": Key(0.0, float, _unit, "in [0, 1]", "frames delivered with a flipped payload bit"),
+        "max_counter_delta": Key(1, int, lambda v: 1 <= v <= 14, "in [1, 14]",
+                                 "largest alive-counter step a receiver accepts: 1 (default) rejects the frame "
+                                 "after a lost one too; 2-3 tolerate some loss, as E2E profile 1's MaxDeltaCounter"),
         "log_format": Key("blf", str, _one_of("blf", "asc", "none"), "blf, asc or none", "CAN log format"),
     },
     "controller": {

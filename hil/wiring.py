@@ -47,7 +47,7 @@ def codec_config(sc: Scenario) -> Any:
     from bus.codec import CodecConfig, FrameLayout
 
     cfg = CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
-                      force_lsb_n=sc["actuator.force_lsb_n"])
+                      force_lsb_n=sc["actuator.force_lsb_n"], max_counter_delta=sc["bus.max_counter_delta"])
     layout = FrameLayout.load(cfg)
     needs = (
         ("sensor.encoder_cpr", layout.encoder.signals["PhiAngle"], math.pi / 2, "rad", "+-pi/2 (a fallen pendulum)"),

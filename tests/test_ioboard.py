@@ -80,3 +80,16 @@ def test_a_scaling_the_frames_cannot_carry_is_refused(override, pattern):
     with pytest.raises(ConfigError, match=pattern):
         codec_config(load_scenario(None, [override]))
     codec_config(load_scenario("ideal"))  # the ideal rig's fine scaling still fits
+
+
+def test_a_larger_counter_delta_keeps_the_frame_after_a_loss(fmu_path):
+    """With max_counter_delta = 1 a lost frame costs the next one too; with 3 only the lost one is gone."""
+    def run(delta):
+        sc = load_scenario(None, ["run.progress=false", "run.duration_s=2", "bus.drop_rate=0.02", "run.seed=5",
+                                  f"bus.max_counter_delta={delta}"])
+        return run_scenario(sc, None, record=False, fmu_path=fmu_path).metrics
+
+    strict, tolerant = run(1), run(3)
+    assert strict["frames_dropped"] == tolerant["frames_dropped"] > 0  # the same seeded losses
+    assert strict["firmware"]["counter_errors"] > 0.3 * strict["frames_dropped"]  # about half are sensor frames
+    assert tolerant["firmware"]["counter_errors"] == 0
