@@ -144,18 +144,70 @@ def solve_pdc_lmis(cfg: DesignConfig, z_min: list[float], z_max: list[float]) ->
     h_val = [np.array(hm.value) for hm in h]
     check_pdc_solution(a_list, b_list, s_val, h_val, cfg.decay_rate, where)
     f = np.vstack([hm @ np.linalg.inv(s_val) for hm in h_val])
+    check_lyapunov(p, z_min, z_max, s_val, f, cfg.decay_rate, where=where)
     return s_val, f
 
 
-def check_pdc_solution(a_list, b_list, s: np.ndarray, h_list, alpha: float, where: str = "") -> None:
-    """Independent numpy check: S > 0 and every LMI block of (21) strictly negative definite."""
-    s = (s + s.T) / 2
+def check_pdc_solution(a_list, b_list, s: np.ndarray, h_list, alpha: float, where: str = "") -> float:
+    """Independent numpy check of (21): S > 0 and every block strictly negative definite.
+
+    Written apart from ``_blocks`` (which builds the cvxpy constraints), straight from Eq. (21):
+    sym(A_m S - B_m H_m) + 2 alpha S < 0 and sym(A_m S - B_m H_n) + sym(A_n S - B_n H_m) + 4 alpha S < 0 (m < n),
+    sym(X) = X + X'. Returns the largest block eigenvalue (negative); DesignError otherwise.
+    """
+    s = 0.5 * (np.asarray(s, float) + np.asarray(s, float).T)
     if np.linalg.eigvalsh(s).min() <= 0:
         raise DesignError(f"LMI solution rejected: S is not positive definite ({where})")
-    for (m, k), g in _blocks(a_list, b_list, s, h_list, alpha):
-        top = np.linalg.eigvalsh((g + g.T) / 2).max()
-        if top >= 0:
-            raise DesignError(f"LMI solution rejected: block ({m}, {k}) has eigenvalue {top:.3g} >= 0 ({where})")
+    a = np.asarray(a_list, float)  # (r, n, n)
+    b = np.asarray(b_list, float).reshape(len(a), -1, 1)
+    h = np.asarray(h_list, float).reshape(len(a), 1, -1)
+    r = len(a)
+    # x[m, n] = A_m S - B_m H_n for every rule pair, then its symmetric part
+    x = np.einsum("mij,jk->mik", a, s)[:, None] - np.einsum("mio,noj->mnij", b, h)
+    sym = x + np.swapaxes(x, -1, -2)
+    worst = -math.inf
+    for m in range(r):
+        for n in range(m, r):
+            g = sym[m, m] + 2 * alpha * s if m == n else sym[m, n] + sym[n, m] + 4 * alpha * s
+            top = float(np.linalg.eigvalsh(g).max())
+            if top >= 0:
+                raise DesignError(f"LMI solution rejected: block ({m}, {n}) has eigenvalue {top:.3g} >= 0 ({where})")
+            worst = max(worst, top)
+    return worst
+
+
+def check_lyapunov(p: PlantParams, z_min: list[float], z_max: list[float], s: np.ndarray, f: np.ndarray,
+                   alpha: float, n_points: int = 20000, seed: int = 0, where: str = "") -> float:
+    """Lyapunov check of the blended closed loop, apart from the LMIs: with P = S^-1,
+    A_cl' P + P A_cl + 2 alpha P < 0 for A_cl = A(z) - B(z) F(z) at the 16 corners and n_points uniform random
+    points of the z box (A(z), B(z) of the 2-state model evaluated at z itself, F(z) = sum_m w_m(z) F_m).
+
+    Returns the largest eigenvalue found (negative); DesignError otherwise.
+    """
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(z_min, float), np.asarray(z_max, float)
+    corners = np.array([[hi[i] if (m >> i) & 1 else lo[i] for i in range(4)] for m in range(16)])
+    z = np.vstack([corners, lo + (hi - lo) * rng.random((n_points, 4))])
+    t = (z - lo) / (hi - lo)
+    bits = (np.arange(16)[:, None] >> np.arange(4)) & 1  # (16, 4): rule m takes z_max where bit i is set
+    w = np.prod(np.where(bits[None], t[:, None, :], 1 - t[:, None, :]), axis=2)  # (N, 16)
+    fz = w @ np.asarray(f, float)  # (N, 2)
+    z1, z2, z3, z4 = z.T
+    a21 = (p.m_c + p.m_p) * p.g * z1 * z2
+    a22 = -p.m_p * p.l * z1 * z3 * z4
+    b2 = -z1 * z3
+    acl = np.zeros((len(z), 2, 2))
+    acl[:, 0, 1] = 1.0
+    acl[:, 1, 0] = a21 - b2 * fz[:, 0]
+    acl[:, 1, 1] = a22 - b2 * fz[:, 1]
+    pm = np.linalg.inv(0.5 * (s + s.T))
+    lyap = np.swapaxes(acl, 1, 2) @ pm + pm @ acl + 2 * alpha * pm
+    top = np.linalg.eigvalsh(lyap)[:, -1]
+    k = int(np.argmax(top))
+    if top[k] >= 0:
+        raise DesignError(f"LMI solution rejected: V = x' S^-1 x is not decreasing at z = "
+                          f"{np.round(z[k], 4).tolist()} (eigenvalue {top[k]:.3g}; {where})")
+    return float(top[k])
 
 
 def design(cfg: DesignConfig | None = None) -> dict[str, Any]:
