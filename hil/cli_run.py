@@ -65,6 +65,9 @@ def summary(m: Mapping[str, Any]) -> str:
         ("observer error rms / max", f"{_fmt(m['observer_rms_error'])} / {_fmt(m['observer_max_error'])} rad/s"),
         ("frames sent / delivered", f"{m['frames_sent']} / {m['frames_delivered']}"),
         ("frames dropped / rejected", f"{m['frames_dropped']} / {m['frames_rejected']}"),
+        ("firmware CRC / counter errors, timeouts",
+         f"{m['firmware']['crc_errors']} / {m['firmware']['counter_errors']} / {m['firmware']['timeouts']}"
+         f"   (driver watchdog trips {m['watchdog_trips']})"),
         ("bus load", f"{100 * m['bus_load']:.1f} %"),
         ("latency mean / max", f"{_fmt(m['latency_mean_s'] and m['latency_mean_s'] * 1e6, ' us')} / "
                                f"{_fmt(m['latency_max_s'] and m['latency_max_s'] * 1e6, ' us')}"),
