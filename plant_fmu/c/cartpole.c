@@ -223,6 +223,9 @@ const char *model_step(ModelData *m, double h, char *msg, size_t n) {
     const double q = ceil(h / P(VR_MAX_STEP) * (1.0 - 1e-12));
     const long steps = q < 1.0 ? 1 : (long)q;
     const double hs = h / (double)steps;
+    /* At a stop the release indicator depends on the input: a new u can make it negative before the step
+     * starts, which no sign change inside the step would reveal. That is an event at the communication point. */
+    if (m->stop != 0 && P(VR_TRACK_LIMIT) > 0.0) model_handle_event(m);
     for (long i = 0; i < steps; i++) substep(m, hs);
     model_update_derived(m);
     for (int i = 0; i < N_STATES; i++)
