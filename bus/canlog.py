@@ -4,10 +4,21 @@ Direction convention: the log is the view of one node, ``node`` (default ``"cont
 CAN adapter. With :class:`bus.channel.Channel` feeding it, that node's own frames (ForceCommand,
 ControllerStatus) are Tx, stamped at their end of frame on the wire; frames it receives (EncoderAngle) are Rx,
 stamped at their delivery time; frames the channel lost on the way to it do not appear; wire bit errors appear
-as error frames. In lockstep runs the timestamps are simulation time in seconds.
+as error frames.
+
+Times: the log starts at ``origin``, fixed before the first frame (python-can's writers would otherwise start
+it at the first frame: ASC makes times relative to it, BLF rounds it down to the millisecond and cannot store
+a pre-1990 start at all). Lockstep runs pass ``origin=0.0``: both formats then read back (python-can's
+readers, default options) as simulation time. Real-time runs pass the run's start as a Unix time: ASC stores
+times relative to it to the microsecond (its ``Begin Triggerblock`` date holds the origin to the millisecond),
+BLF stores absolute times to the nanosecond from a header start time held to the millisecond (the origin
+rounded down; a start before 1990 is stored as 0, which is exact for origin 0.0). Frames before the origin
+are refused.
 """
 from __future__ import annotations
 
+import datetime
+import math
 from pathlib import Path
 
 import can
@@ -28,6 +39,8 @@ class CanLogWriter(can.Listener):
         Node whose view the log is (see the module docstring).
     channel
         CAN channel number written for messages that carry none.
+    origin
+        Start of the log, s: 0.0 for simulation time, the run's start (Unix time) in real time.
 
     Raises
     ------
@@ -35,9 +48,11 @@ class CanLogWriter(can.Listener):
         Unsupported suffix or a file that cannot be created.
     """
 
-    def __init__(self, path: str | Path, *, node: str = "controller", channel: int = 1) -> None:
+    def __init__(self, path: str | Path, *, node: str = "controller", channel: int = 1,
+                 origin: float = 0.0) -> None:
         self.path = Path(path)
         self.node = node
+        _check_origin(origin)
         suffix = self.path.suffix.lower()
         if suffix not in SUFFIXES:
             raise BusError(f"CAN log '{self.path}' must end in .blf or .asc, got '{suffix or '(none)'}'")
@@ -46,13 +61,41 @@ class CanLogWriter(can.Listener):
             self._writer = writer_type(self.path, channel=channel)
         except OSError as exc:
             raise BusError(f"cannot create CAN log '{self.path}': {exc.strerror or exc}") from exc
+        self._blf = suffix == ".blf"
         self.frames = 0
         self._closed = False
+        self.origin = float(origin)
+        self._started = False
+
+    def set_origin(self, origin: float) -> None:
+        """Set the log's start time (s), e.g. the epoch once a real-time run starts; before the first frame only.
+
+        Raises
+        ------
+        BusError
+            ``origin`` is not a finite time >= 0, or frames have been written already.
+        """
+        _check_origin(origin)
+        if self._started:
+            raise BusError(f"CAN log '{self.path}': origin set after the first frame was written")
+        self.origin = float(origin)
+
+    def _start(self) -> None:
+        self._started = True
+        if self._blf:
+            _start_blf(self._writer, self.origin)
+        else:
+            _start_asc(self._writer, self.origin)
 
     def write(self, msg: can.Message) -> None:
         """Append one message (its ``timestamp``, ``is_rx`` and ``channel`` are written as they are)."""
         if self._closed:
             raise BusError(f"CAN log '{self.path}' is already closed")
+        if not self._started:
+            self._start()
+        if msg.timestamp < self.origin:
+            raise BusError(f"CAN log '{self.path}': frame at t={msg.timestamp!r} s is before the log's "
+                           f"origin {self.origin!r} s")
         self._writer.on_message_received(msg)
         self.frames += 1
 
@@ -63,6 +106,8 @@ class CanLogWriter(can.Listener):
     def stop(self) -> None:
         """Flush and close the file; safe to call more than once (e.g. on Ctrl-C paths)."""
         if not self._closed:
+            if not self._started:  # an empty log still gets its trigger block / start time
+                self._start()
             self._closed = True
             self._writer.stop()
 
@@ -73,3 +118,28 @@ class CanLogWriter(can.Listener):
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def _check_origin(origin: object) -> None:
+    if isinstance(origin, bool) or not isinstance(origin, (int, float)) or not (
+            math.isfinite(origin) and origin >= 0):
+        raise BusError(f"CAN log origin must be a finite time >= 0 s, got {origin!r}")
+
+
+#: BLF headers hold a SYSTEMTIME; python-can stores earlier start times as all zeros (read back as 0).
+_BLF_FIRST_START = 631152000.0  # 1990-01-01 UTC
+
+
+def _start_blf(writer: can.BLFWriter, origin: float) -> None:
+    """Fix the BLF start time (python-can 4.6 takes it from the first object when it is still ``None``)."""
+    # The header keeps milliseconds: start on the origin's millisecond so that start + offset is exact.
+    writer.start_timestamp = int(origin * 1000) / 1000 if origin >= _BLF_FIRST_START else 0.0
+
+
+def _start_asc(writer: can.ASCWriter, origin: float) -> None:
+    """Write the ASC trigger block header at ``origin`` (python-can 4.6 writes it at the first event)."""
+    writer.started = writer.last_timestamp = origin
+    date = writer._format_header_datetime(datetime.datetime.fromtimestamp(origin))
+    writer.file.write(f"Begin Triggerblock {date}\n")
+    writer.header_written = True
+    writer.log_event("Start of measurement", origin)

@@ -249,12 +249,11 @@ def test_logs_read_back_frame_for_frame(tmp_path: Path, suffix: str) -> None:
     reader = can.BLFReader if suffix == ".blf" else can.ASCReader
     back = list(reader(str(tmp_path / f"can{suffix}")))
     assert len(back) == len(written) > 500
-    t0 = written[0].timestamp if suffix == ".asc" else 0.0  # ASC stores times relative to the first event
-    for w, r in zip(written, back):
+    for w, r in zip(written, back):  # simulation time, as written (ASC keeps microseconds, BLF nanoseconds)
         assert r.is_error_frame == w.is_error_frame
         if not w.is_error_frame:
             assert (r.arbitration_id, bytes(r.data), r.is_rx) == (w.arbitration_id, bytes(w.data), w.is_rx)
-        assert r.timestamp == pytest.approx(w.timestamp - t0, abs=1e-6)
+        assert r.timestamp == pytest.approx(w.timestamp, abs=0.6e-6)
     times = [w.timestamp for w in written]
     assert times == sorted(times)
     rx = [w for w in written if w.is_rx and not w.is_error_frame]
@@ -264,6 +263,35 @@ def test_logs_read_back_frame_for_frame(tmp_path: Path, suffix: str) -> None:
     assert len(rx) == to_controller  # frames lost on the way to the controller are not in its log
     assert len(tx) + len(rx) + ch.frames_dropped >= ch.frames_sent - 1  # only abandoned/in-flight frames missing
     assert sum(w.is_error_frame for w in written) == ch.retransmissions
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_log_times_are_simulation_time_from_the_origin(tmp_path: Path, suffix: str) -> None:
+    reader = can.BLFReader if suffix == ".blf" else can.ASCReader
+    times = [0.5, 0.5012345, 1.25]
+    with CanLogWriter(tmp_path / f"a{suffix}", origin=0.0) as log:
+        for t in times:
+            log.write(can.Message(timestamp=t, arbitration_id=0x100, data=bytes(7), is_extended_id=False))
+    back = [m.timestamp for m in reader(str(tmp_path / f"a{suffix}"))]
+    assert back == pytest.approx(times, abs=0.6e-6)
+    # a real-time run: times relative to its origin (ASC) or absolute (BLF, origin kept to the millisecond)
+    origin = 1_700_000_000.123
+    with CanLogWriter(tmp_path / f"b{suffix}") as log:
+        log.set_origin(origin)  # known once the run starts, before its first frame
+        for t in times:
+            log.write(can.Message(timestamp=origin + t, arbitration_id=0x100, data=bytes(7), is_extended_id=False))
+    back = [m.timestamp for m in reader(str(tmp_path / f"b{suffix}"))]
+    expect = [origin + t for t in times] if suffix == ".blf" else times
+    assert back == pytest.approx(expect, abs=1e-6)
+    with CanLogWriter(tmp_path / f"c{suffix}", origin=1.0) as log, pytest.raises(BusError, match="0.5.*origin 1.0"):
+        log.write(can.Message(timestamp=0.5, arbitration_id=0x100, data=bytes(7), is_extended_id=False))
+    with CanLogWriter(tmp_path / f"d{suffix}") as log, pytest.raises(BusError, match="after the first frame"):
+        log.write(can.Message(timestamp=0.5, arbitration_id=0x100, data=bytes(7), is_extended_id=False))
+        log.set_origin(0.25)
+    with pytest.raises(BusError, match="origin must be a finite time >= 0 s, got -1.0"):
+        CanLogWriter(tmp_path / f"e{suffix}", origin=-1.0)
+    CanLogWriter(tmp_path / f"f{suffix}").stop()  # an empty log is still a valid file
+    assert list(reader(str(tmp_path / f"f{suffix}"))) == []
 
 
 def test_log_writer_refuses_unknown_suffix(tmp_path: Path) -> None:
