@@ -35,6 +35,9 @@ class DesignConfig:
     decay_rate : alpha >= 0; the LMIs then certify V_dot <= -2 alpha V for every rule pair.
     u_ts_max : bound (N) on |F_m x_bar| over the certified ellipsoid; keeps the LMI gains moderate.
     ref11_M, ref11_N : LQR weights of each rule of the ref [11] controller (the paper's M and N by default).
+    lmi_margin : every LMI block is required to be <= -lmi_margin I (and S >= lmi_margin I). 1e-2 costs 0.4 %
+        of det S against 1e-6 and leaves the Lyapunov check of the blended loop a margin of about -5.6e-3
+        instead of -5.6e-7 (controller/DESIGN.md).
     """
 
     params: PlantParams = field(default_factory=PlantParams)
@@ -47,7 +50,7 @@ class DesignConfig:
     ref11_M: tuple[float, float, float, float] = (50.0, 1.0, 50.0, 1.0)
     ref11_N: float = 1.0
     solver: str = "CLARABEL"
-    lmi_margin: float = 1e-6
+    lmi_margin: float = 1e-2
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float) -> None:
@@ -115,7 +118,9 @@ def solve_pdc_lmis(cfg: DesignConfig, z_min: list[float], z_max: list[float]) ->
 
     Besides (21): the ellipsoid x_bar' S^-1 x_bar <= 1 (invariant, certified) lies inside the operating region
     (S_11 <= phi_max^2, S_22 <= phi_dot_max^2) so the T-S model is exact on it, |F_m x_bar| <= u_ts_max on it,
-    and log det S is maximised. Every block is re-checked with numpy before the result is accepted.
+    and log det S is maximised. Every block is re-checked with separate numpy code (check_pdc_solution), and
+    V = x' S^-1 x on the blended closed loop at random points of the z box (check_lyapunov), before the result
+    is accepted.
     """
     import cvxpy as cp
 
@@ -133,7 +138,8 @@ def solve_pdc_lmis(cfg: DesignConfig, z_min: list[float], z_max: list[float]) ->
     for hm in h:
         cons.append(cp.bmat([[s, hm.T], [hm, np.array([[cfg.u_ts_max ** 2]])]]) >> 0)
     prob = cp.Problem(cp.Maximize(cp.log_det(s)), cons)
-    where = f"region |phi| <= {cfg.phi_max:g} rad, |phi_dot| <= {cfg.phi_dot_max:g} rad/s, decay rate {cfg.decay_rate:g}"
+    where = (f"region |phi| <= {cfg.phi_max:g} rad, |phi_dot| <= {cfg.phi_dot_max:g} rad/s, "
+             f"decay rate {cfg.decay_rate:g}")
     try:
         prob.solve(solver=cfg.solver.upper())
     except cp.error.SolverError as exc:

@@ -142,3 +142,54 @@ def test_cached_design_keyed_by_config(tmp_path, monkeypatch):
     assert cached_design(cfg) == first
     other = cached_design(dataclasses.replace(cfg, phi_max=math.pi / 6))
     assert other["version"] != first["version"] and len(list(tmp_path.glob("gains-*.json"))) == 2
+
+
+def test_block_check_is_independent_of_the_constraint_builder(monkeypatch):
+    # a wrong block formula in the cvxpy constraints (here +B H instead of -B H) must not pass the check
+    import controller.design as d
+
+    right_blocks = d._blocks
+
+    def wrong_blocks(a_list, b_list, s, h_list, alpha):
+        return right_blocks(a_list, [-b for b in b_list], s, h_list, alpha)
+
+    monkeypatch.setattr(d, "_blocks", wrong_blocks)
+    with pytest.raises(DesignError, match="rejected: block"):
+        d.design()
+
+
+def _lyapunov_reference(p, z_min, z_max, s, f, alpha, z):
+    """Loop version from the fuzzy module: max eigenvalue of A_cl' P + P A_cl + 2 alpha P at z."""
+    a, b = fuzzy.ts_matrices(z, p)
+    w = fuzzy.weights(fuzzy.memberships(z, z_min, z_max))
+    acl = a - b @ (w @ f).reshape(1, 2)
+    pm = np.linalg.inv(s)
+    return np.linalg.eigvalsh(acl.T @ pm + pm @ acl + 2 * alpha * pm).max()
+
+
+def test_lyapunov_decreases_on_the_blended_closed_loop_with_margin(doc):
+    from controller.design import check_lyapunov
+
+    p, z_min, z_max, _ = _rule_matrices(doc)
+    s, f = np.array(doc["ts"]["S"]), np.array(doc["ts"]["F"])
+    worst = check_lyapunov(p, z_min, z_max, s, f, 0.0, n_points=20000)
+    # lmi_margin = 1e-2 leaves about -5.6e-3 (1e-6 left -5.6e-7): a margin, not rounding
+    assert worst < -1e-3
+    rng = np.random.default_rng(1)
+    span = np.subtract(z_max, z_min)
+    ref = max(_lyapunov_reference(p, z_min, z_max, s, f, 0.0, list(z_min + span * rng.random(4))) for _ in range(300))
+    assert worst >= ref - 1e-9  # the vectorised check finds at least the loop's worst point
+    # not vacuous: halving the angle gains leaves the pendulum unstabilised somewhere in the box
+    with pytest.raises(DesignError, match="not decreasing"):
+        check_lyapunov(p, z_min, z_max, s, f * [0.5, 1.0], 0.0, n_points=2000)
+
+
+def test_decay_rate_certified_by_lyapunov_check():
+    from controller.design import check_lyapunov
+
+    doc = design(DesignConfig(decay_rate=1.0))
+    p, z_min, z_max, _ = _rule_matrices(doc)
+    s, f = np.array(doc["ts"]["S"]), np.array(doc["ts"]["F"])
+    assert check_lyapunov(p, z_min, z_max, s, f, 1.0) < 0
+    with pytest.raises(DesignError, match="not decreasing"):
+        check_lyapunov(p, z_min, z_max, s, f, 3.0)
