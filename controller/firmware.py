@@ -12,7 +12,8 @@ In INIT and SAFE the command is 0 N with Mode = SAFE. On the first arm the obser
 ``observer_init`` says (zero: the paper's start-up, or the measurement); on a re-arm after SAFE always at the
 measurement (xh1 = phi / x, derivatives 0), so that the command resumes at the law's value. In RUN:
 observers, law, non-finite -> 0 N and a fault (observers restarted), saturation at +-u_max. Every tick
-returns the ForceCommand frame; every status_period_s the ControllerStatus frame too. Gains are turned into plain-float closures once; the tick uses no numpy.
+returns the ForceCommand frame; every status_period_s the ControllerStatus frame too. Gains are turned into
+plain-float closures once; the tick uses no numpy.
 
 The cart velocity comes from the cart encoder through ``cart_velocity``: the differentiator (Hoicd on x),
 the backward difference, or "auto" (the differentiator with an observer, the difference without).
