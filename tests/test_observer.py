@@ -12,10 +12,15 @@ from hil.errors import ConfigError
 
 
 def test_defaults_have_the_papers_poles():
-    a = np.array([[0, 1, 0], [0, 0, 1], [-1e6, -3e4, -300.0]])
-    np.testing.assert_allclose(np.sort(np.linalg.eigvals(a).real), [-100, -100, -100], rtol=1e-3)
-    from controller.observers import eso_matrices
+    from controller.observers import eso_matrices, hoicd_matrices
 
+    a, b = hoicd_matrices(0.01, (1, 3, 3))
+    # (s + 100)^3 = s^3 + 300 s^2 + 3e4 s + 1e6; a triple root's eigenvalues are ill-conditioned, so compare the
+    # characteristic polynomial tightly and the poles loosely
+    np.testing.assert_allclose(np.poly(a), [1.0, 300.0, 3e4, 1e6], rtol=1e-9)
+    np.testing.assert_allclose(np.sort(np.linalg.eigvals(a).real), [-100, -100, -100], rtol=1e-3)
+    # unit DC gain from y to xh1 (the steady state of a constant input is xh = [y, 0, 0])
+    np.testing.assert_allclose(-np.linalg.solve(a, b).ravel(), [1.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(np.sort(np.linalg.eigvals(eso_matrices(0.01, (6, 11, 6))[0]).real),
                                [-300, -200, -100], rtol=1e-9)
 
