@@ -1,10 +1,14 @@
-"""Shared fixtures: the CartPole FMU built once per test session."""
+"""Shared fixtures: the CartPole FMU built once per test session, and a raw FMI harness over its C functions."""
 from __future__ import annotations
 
+import ctypes
 import os
 from pathlib import Path
+from typing import Iterator
 
 import pytest
+
+CS, ME = 1, 0  # fmi2CoSimulation, fmi2ModelExchange
 
 
 @pytest.fixture(scope="session")
@@ -22,3 +26,89 @@ def fmu_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
             del os.environ["CARTPOLE_HIL_CACHE"]
         else:
             os.environ["CARTPOLE_HIL_CACHE"] = old
+
+
+class RawFmu:
+    """The FMU's library loaded by FMPy's FMU2Slave, driven through its C functions (status codes, no exceptions).
+
+    The logger collects the messages; the memory callbacks count every allocateMemory / freeMemory call and keep
+    the set of blocks still allocated, so a test can see a leak of a single block.
+    """
+
+    def __init__(self, fmu_path: Path, tmp: Path) -> None:
+        from fmpy import calloc, extract, free, read_model_description
+        from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+        self.md = read_model_description(str(fmu_path))
+        self.messages: list[str] = []
+        self.allocations = 0
+        self.frees = 0
+        self.live: set[int] = set()
+        self.foreign_frees = 0  # blocks freed that these callbacks did not allocate
+        self._calloc, self._free = calloc, free
+        self.cb = fmi2CallbackFunctions()
+        self.cb.logger = fmi2CallbackLoggerTYPE(lambda env, name, status, cat, msg: self.messages.append(msg.decode()))
+        self.cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(self._allocate)
+        self.cb.freeMemory = fmi2CallbackFreeMemoryTYPE(self._release)
+        self.slave = FMU2Slave(guid=self.md.guid, unzipDirectory=str(extract(str(fmu_path), str(tmp))),
+                               modelIdentifier="CartPole", instanceName="raw")
+        self.dll = self.slave.dll
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+
+    def _allocate(self, n: int, size: int) -> int | None:
+        p = self._calloc(n, size)
+        if p:
+            self.allocations += 1
+            self.live.add(p)
+        return p
+
+    def _release(self, p: int | None) -> None:
+        if p is None:
+            return  # free(NULL) is allowed and does nothing
+        self.frees += 1
+        if p in self.live:
+            self.live.discard(p)
+        else:
+            self.foreign_frees += 1
+        self._free(p)
+
+    def instantiate(self, kind: int, name: bytes = b"raw", guid: str | None = None,
+                    logging_on: bool = False) -> ctypes.c_void_p:
+        """fmi2Instantiate of a CS or ME instance (a NULL pointer on failure)."""
+        guid = self.md.guid if guid is None else guid
+        return ctypes.c_void_p(self.dll.fmi2Instantiate(name, kind, guid.encode(), b"", ctypes.byref(self.cb), 0,
+                                                        int(logging_on)))
+
+    def initialize(self, c: ctypes.c_void_p, **values: float) -> None:
+        """Setup, initialisation mode with the values by name, exit: asserts every call returns fmi2OK."""
+        assert self.dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == 0
+        assert self.dll.fmi2EnterInitializationMode(c) == 0
+        if values:
+            assert self.set_real(c, values) == 0, self.messages[-1:]
+        assert self.dll.fmi2ExitInitializationMode(c) == 0, self.messages[-1:]
+
+    def set_real(self, c: ctypes.c_void_p, values: dict[str, float] | list[tuple[int, float]]) -> int:
+        """fmi2SetReal by name (a dict) or by raw value reference (a list of pairs); the status code."""
+        pairs = [(self.vr[k], v) for k, v in values.items()] if isinstance(values, dict) else values
+        vrs = (ctypes.c_uint * len(pairs))(*(vr for vr, _ in pairs))
+        vals = (ctypes.c_double * len(pairs))(*(v for _, v in pairs))
+        return self.dll.fmi2SetReal(c, vrs, len(pairs), vals)
+
+    def get_real(self, c: ctypes.c_void_p, names: list[str] | list[int]) -> list[float]:
+        """fmi2GetReal by name or value reference; asserts fmi2OK."""
+        vrs = [self.vr[n] if isinstance(n, str) else n for n in names]
+        vals = (ctypes.c_double * len(vrs))()
+        assert self.dll.fmi2GetReal(c, (ctypes.c_uint * len(vrs))(*vrs), len(vrs), vals) == 0, self.messages[-1:]
+        return list(vals)
+
+    def close(self) -> None:
+        self.slave.freeLibrary()
+
+
+@pytest.fixture
+def raw_fmu(fmu_path: Path, tmp_path: Path) -> Iterator[RawFmu]:
+    """A fresh :class:`RawFmu` (its own extracted copy of the FMU), unloaded after the test."""
+    raw = RawFmu(fmu_path, tmp_path)
+    yield raw
+    raw.close()

@@ -37,6 +37,7 @@ typedef struct {
 
 typedef struct {
     unsigned magic;
+    fmi2Type type; /* the interface the state belongs to: its call-order state means nothing in the other */
     InstanceState state;
     double time;
     ModelData m;
@@ -52,6 +53,10 @@ static void log_msg(const Instance *inst, fmi2Status status, const char *categor
     for (char *p = buf; *p; p++)
         if (*p == '%') *p = ' '; /* the logger takes a format string */
     inst->cb.logger(inst->cb.componentEnvironment, inst->name, status, category, buf);
+}
+
+static const char *type_name(fmi2Type type) {
+    return type == fmi2CoSimulation ? "Co-Simulation" : "Model Exchange";
 }
 
 static fmi2Status fail(Instance *inst, const char *fn, const char *msg) {
@@ -71,8 +76,7 @@ static int allowed(Instance *inst, const char *fn, int states) {
 static int allowed_type(Instance *inst, const char *fn, fmi2Type type, int states) {
     if (!inst) return 0;
     if (inst->type != type) {
-        log_msg(inst, fmi2Error, "logStatusError", "%s: only for %s", fn,
-                type == fmi2CoSimulation ? "Co-Simulation" : "Model Exchange");
+        log_msg(inst, fmi2Error, "logStatusError", "%s: only for %s", fn, type_name(type));
         return 0;
     }
     return allowed(inst, fn, states);
@@ -134,8 +138,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     inst->state = S_INSTANTIATED;
     inst->time = 0.0;
     model_set_defaults(&inst->m);
-    log_msg(inst, fmi2OK, "logEvents", "fmi2Instantiate: %s instance created",
-            fmuType == fmi2CoSimulation ? "Co-Simulation" : "Model Exchange");
+    log_msg(inst, fmi2OK, "logEvents", "fmi2Instantiate: %s instance created", type_name(fmuType));
     return inst;
 }
 
@@ -273,6 +276,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     SavedState *s = *FMUstate ? (SavedState *)*FMUstate : inst->cb.allocateMemory(1, sizeof(SavedState));
     if (!s) return fail(inst, "fmi2GetFMUstate", "out of memory");
     s->magic = STATE_MAGIC;
+    s->type = inst->type;
     s->state = inst->state;
     s->time = inst->time;
     s->m = inst->m;
@@ -284,6 +288,11 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     CHECK("fmi2SetFMUstate", S_ANY);
     const SavedState *s = (const SavedState *)FMUstate;
     if (!s || s->magic != STATE_MAGIC) return fail(inst, "fmi2SetFMUstate", "not an FMU state of this model");
+    if (s->type != inst->type) { /* refused without touching the instance, which can go on */
+        log_msg(inst, fmi2Error, "logStatusError", "fmi2SetFMUstate: a %s state cannot be set on a %s instance",
+                type_name(s->type), type_name(inst->type));
+        return fmi2Error;
+    }
     inst->state = s->state;
     inst->time = s->time;
     inst->m = s->m;

@@ -1,0 +1,42 @@
+"""FMI 2.0 conformance of the FMU's C functions, through the raw harness of conftest.py."""
+from __future__ import annotations
+
+import ctypes
+
+from conftest import CS, ME, RawFmu
+
+
+def test_set_fmu_state_refuses_a_state_of_the_other_interface(raw_fmu: RawFmu) -> None:
+    dll = raw_fmu.dll
+    cs, me = raw_fmu.instantiate(CS, b"cs"), raw_fmu.instantiate(ME, b"me")
+    raw_fmu.initialize(cs, phi0=0.3)
+    raw_fmu.initialize(me, phi0=0.1)
+    assert dll.fmi2DoStep(cs, 0.0, 1e-2, 0) == 0
+    cs_state, me_state = ctypes.c_void_p(), ctypes.c_void_p()
+    assert dll.fmi2GetFMUstate(cs, ctypes.byref(cs_state)) == 0
+    assert dll.fmi2GetFMUstate(me, ctypes.byref(me_state)) == 0
+    y = raw_fmu.get_real(cs, ["x", "x_dot", "phi", "phi_dot"])
+
+    assert dll.fmi2SetFMUstate(cs, me_state) == 3
+    assert "fmi2SetFMUstate: a Model Exchange state cannot be set on a Co-Simulation instance" in raw_fmu.messages[-1]
+    assert dll.fmi2SetFMUstate(me, cs_state) == 3
+    assert "a Co-Simulation state cannot be set on a Model Exchange instance" in raw_fmu.messages[-1]
+    # a refused state changes nothing: both instances go on where they were
+    assert raw_fmu.get_real(cs, ["x", "x_dot", "phi", "phi_dot"]) == y
+    assert dll.fmi2DoStep(cs, 1e-2, 1e-2, 0) == 0
+    assert dll.fmi2EnterContinuousTimeMode(me) == 0
+
+    # the same through serialization: the type travels with the bytes
+    size = ctypes.c_size_t()
+    assert dll.fmi2SerializedFMUstateSize(me, me_state, ctypes.byref(size)) == 0
+    blob = (ctypes.c_char * size.value)()
+    assert dll.fmi2SerializeFMUstate(me, me_state, blob, size) == 0
+    copy = ctypes.c_void_p()
+    assert dll.fmi2DeSerializeFMUstate(cs, blob, size, ctypes.byref(copy)) == 0
+    assert dll.fmi2SetFMUstate(cs, copy) == 3 and dll.fmi2DoStep(cs, 2e-2, 1e-2, 0) == 0
+    # a state of the same interface is still accepted
+    assert dll.fmi2SetFMUstate(cs, cs_state) == 0 and raw_fmu.get_real(cs, ["x", "x_dot", "phi", "phi_dot"]) == y
+    for c, s in ((cs, cs_state), (me, me_state), (cs, copy)):
+        assert dll.fmi2FreeFMUstate(c, ctypes.byref(s)) == 0
+    dll.fmi2FreeInstance(cs)
+    dll.fmi2FreeInstance(me)
