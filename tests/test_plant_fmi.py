@@ -40,3 +40,24 @@ def test_set_fmu_state_refuses_a_state_of_the_other_interface(raw_fmu: RawFmu) -
         assert dll.fmi2FreeFMUstate(c, ctypes.byref(s)) == 0
     dll.fmi2FreeInstance(cs)
     dll.fmi2FreeInstance(me)
+
+
+def test_a_refused_set_real_changes_nothing(raw_fmu: RawFmu) -> None:
+    vr = raw_fmu.vr
+    c = raw_fmu.instantiate(CS)
+    assert raw_fmu.dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == 0
+    assert raw_fmu.dll.fmi2EnterInitializationMode(c) == 0
+    # initialisation mode: a good parameter followed by an unknown value reference
+    assert raw_fmu.set_real(c, [(vr["m_p"], 0.5), (99, 1.0)]) == 3
+    assert "unknown value reference 99" in raw_fmu.messages[-1]
+    assert raw_fmu.get_real(c, ["m_p"]) == [0.2]
+    assert raw_fmu.dll.fmi2ExitInitializationMode(c) == 0
+    # stepping: a good input followed by a bad value reference, a fixed parameter, a non-finite input
+    for bad in [(99, 1.0), (vr["m_p"], 0.5), (vr["x"], 1.0)]:
+        assert raw_fmu.set_real(c, [(vr["u"], 3.0), bad]) == 3
+        assert raw_fmu.get_real(c, ["u", "m_p", "x"]) == [0.0, 0.2, 0.0]
+    assert raw_fmu.dll.fmi2DoStep(c, 0.0, 0.1, 0) == 0
+    assert raw_fmu.get_real(c, ["x", "x_dot"]) == [0.0, 0.0]  # no force got through
+    assert raw_fmu.set_real(c, [(vr["u"], 3.0), (vr["d"], float("inf"))]) == 3
+    assert "input d = inf is not finite" in raw_fmu.messages[-1] and raw_fmu.get_real(c, ["u", "d"]) == [0.0, 0.0]
+    raw_fmu.dll.fmi2FreeInstance(c)

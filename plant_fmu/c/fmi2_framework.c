@@ -213,6 +213,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
     CHECK("fmi2SetReal", S_INSTANTIATED | S_INIT | S_EVENT | S_CONTINUOUS | S_STEP_COMPLETE);
     if (nvr && (!vr || !value)) return fail(inst, "fmi2SetReal", "null argument");
+    /* validate every value first, then assign: a refused call changes nothing */
     for (size_t i = 0; i < nvr; i++) {
         if (vr[i] >= N_REALS) {
             log_msg(inst, fmi2Error, "logStatusError", "fmi2SetReal: unknown value reference %u", vr[i]);
@@ -230,8 +231,8 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
                     v->kind == KIND_PARAMETER ? "after initialisation (fixed parameter)" : "(not an input)");
             return fmi2Error;
         }
-        inst->m.r[vr[i]] = value[i];
     }
+    for (size_t i = 0; i < nvr; i++) inst->m.r[vr[i]] = value[i];
     return fmi2OK;
 }
 
