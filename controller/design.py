@@ -2,11 +2,13 @@
 
 The gains document (``design()``) is plain JSON: ``lqr.K``, ``ts.F`` (16 x 2), ``ts.S``, ``ts.bounds``,
 ``ref11.F`` (16 x 4), ``ref11.bounds``, ``plant`` (for z1 and the ESO input gain), ``design_inputs`` and
-``version`` (a hash of the inputs). See controller/DESIGN.md for the choices.
+``version`` (a hash of the inputs), ``design_sources`` (a hash of the code and solver versions that shape the
+gains, ``source_digest``). See controller/DESIGN.md for the choices.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -24,6 +26,10 @@ from plant_fmu.reference import PlantParams
 
 FORMAT = 1
 SOLVERS = ("CLARABEL", "SCS")
+#: Modules whose code shapes the gains (the design, the T-S model, the linearisation) and the packages that solve
+#: or evaluate it: a change to any of them must not reuse cached gains.
+DESIGN_MODULES = ("controller.design", "controller.fuzzy", "plant_fmu.reference")
+DESIGN_PACKAGES = ("cvxpy", "clarabel", "scs", "scipy", "numpy")
 
 
 @dataclass(frozen=True)
@@ -234,6 +240,7 @@ def design(cfg: DesignConfig | None = None) -> dict[str, Any]:
     return {
         "format": FORMAT,
         "version": cfg.digest(),
+        "design_sources": source_digest(),
         "plant": dataclasses.asdict(p),
         "lqr": {"K": k.tolist()},
         "ts": {"F": f.tolist(), "S": s.tolist(), "bounds": bounds, "decay_rate": cfg.decay_rate},
@@ -243,6 +250,24 @@ def design(cfg: DesignConfig | None = None) -> dict[str, Any]:
     }
 
 
+@functools.lru_cache(maxsize=None)  # once per process: reading package metadata costs ~8 ms
+def source_digest(modules: tuple[str, ...] = DESIGN_MODULES, packages: tuple[str, ...] = DESIGN_PACKAGES) -> str:
+    """Hash of the source files of `modules` and the installed versions of `packages`."""
+    import importlib
+    import importlib.metadata
+
+    h = hashlib.sha256()
+    for name in modules:
+        h.update(name.encode() + b"\0" + Path(importlib.import_module(name).__file__).read_bytes() + b"\0")
+    for name in packages:
+        try:
+            version = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            version = "-"
+        h.update(f"{name}={version}\0".encode())
+    return h.hexdigest()[:16]
+
+
 def cache_dir() -> Path:
     """$CARTPOLE_HIL_CACHE, or ~/.cache/cartpole-hil."""
     env = os.environ.get("CARTPOLE_HIL_CACHE")
@@ -250,9 +275,9 @@ def cache_dir() -> Path:
 
 
 def cached_design(cfg: DesignConfig | None = None) -> dict[str, Any]:
-    """design(cfg), cached on disk by the hash of cfg (a corrupt cache entry is re-solved)."""
+    """design(cfg), cached on disk by the hash of cfg and of the design sources (a corrupt entry is re-solved)."""
     cfg = cfg or DesignConfig()
-    path = cache_dir() / f"gains-{cfg.digest()}.json"
+    path = cache_dir() / f"gains-{cfg.digest()}-{source_digest()}.json"
     if path.exists():
         try:
             return load_gains(path)

@@ -2,6 +2,7 @@
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -193,3 +194,39 @@ def test_decay_rate_certified_by_lyapunov_check():
     assert check_lyapunov(p, z_min, z_max, s, f, 1.0) < 0
     with pytest.raises(DesignError, match="not decreasing"):
         check_lyapunov(p, z_min, z_max, s, f, 3.0)
+
+
+def test_source_digest_covers_the_code_that_shapes_the_gains(tmp_path, monkeypatch):
+    import sys
+
+    from controller.design import DESIGN_MODULES, source_digest
+
+    assert {"controller.design", "controller.fuzzy", "plant_fmu.reference"} <= set(DESIGN_MODULES)
+    # a one-byte change in a copy of fuzzy.py (imported under another name) changes the digest
+    fake = tmp_path / "fuzzy_copy.py"
+    fake.write_bytes(Path(fuzzy.__file__).read_bytes())
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = source_digest(("fuzzy_copy",), ())
+    fake.write_bytes(fake.read_bytes() + b"#")
+    source_digest.cache_clear()
+    sys.modules.pop("fuzzy_copy", None)
+    assert source_digest(("fuzzy_copy",), ()) != before
+    source_digest.cache_clear()
+
+
+def test_cached_design_keyed_by_design_sources(tmp_path, monkeypatch):
+    import controller.design as d
+
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))
+    cfg = DesignConfig(phi_dot_max=3.0)
+    first = d.cached_design(cfg)
+    assert first["design_sources"] == d.source_digest()
+    # edited design code (another digest) must not reuse the gains solved by the old code
+    monkeypatch.setattr(d, "source_digest", lambda: "0123456789abcdef")
+    solved = []
+    real_design = d.design
+    monkeypatch.setattr(d, "design", lambda c: solved.append(c) or real_design(c))
+    d.cached_design(cfg)
+    assert solved == [cfg] and len(list(tmp_path.glob("gains-*.json"))) == 2
+    d.cached_design(cfg)
+    assert solved == [cfg]
