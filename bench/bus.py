@@ -82,7 +82,7 @@ def _channel(n: int) -> tuple[float, float, float]:
     bits_us = _per_call_us(lambda k: [frame_bits(0x100, data) for _ in range(k)], n)
     clean = _per_call_us(run(ChannelConfig()), n)
     faulty = _per_call_us(run(ChannelConfig(jitter_s=20e-6, drop_rate=0.01, burst_drop_rate=0.001,
-                                            bit_error_rate=0.01, payload_fault_rate=0.01)), n)
+                                            bit_error_rate=1e-4, payload_fault_rate=0.01)), n)
     return clean, faulty, bits_us
 
 

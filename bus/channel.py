@@ -13,10 +13,16 @@ Model
   ``drop_rate``; and in bursts: outside a burst each frame starts one with ``burst_drop_rate``, and a burst
   drops that frame and the next ``burst_length - 1`` frames of the bus. Long-run loss fraction:
   ``b = q L / (1 - q + q L)`` from bursts (``q`` burst_drop_rate, ``L`` burst_length) plus ``(1 - b) drop_rate``.
-* Wire bit error (``bit_error_rate``, per transmission attempt): CAN's CRC-15 catches it, the attempt is
-  aborted at a uniformly drawn bit position k, then an error flag (6), error delimiter (8) and IFS (3) follow:
-  the bus is busy for ``k + 17`` bits, and the frame re-enters arbitration. After 32 failed attempts (the
-  transmit error counter reaching bus-off at 256) the frame is abandoned and counted as dropped.
+* Wire bit errors (``bit_error_rate``, the probability that a bit on the wire is flipped, bits independent):
+  a transmission attempt of ``W`` wire bits (SOF through EOF, stuff bits included, the IFS excluded) is hit
+  with ``p = 1 - (1 - bit_error_rate)**W``; its first errored bit ``k`` is drawn from the exact conditional
+  law ``P(k) ~ (1 - bit_error_rate)**(k - 1)``, k = 1..W (uniform when ``bit_error_rate * W << 1``). Where
+  the error frame starts: the disturbance is on the bus, so the transmitter, which monitors every bit it
+  sends, sees its own bit error at once (a bit error, or in the ACK slot an ACK error) and starts its error
+  flag at bit ``k + 1``; the attempt costs ``k`` bits plus error flag (6), error delimiter (8) and IFS (3),
+  ``k + 17`` bits, and the frame re-enters arbitration. (A disturbance seen only by a receiver would be caught
+  by its stuff or form check at ``k`` or by CRC-15 after the ACK delimiter: not modelled.) After 32 failed
+  attempts (the transmit error counter reaching bus-off at 256) the frame is abandoned and counted as dropped.
 * Payload fault (``payload_fault_rate``): one uniformly drawn payload bit is flipped in the delivered copy;
   the frame passes CAN's CRC (as a fault inside a node would) and only the E2E CRC-8 can catch it.
 
@@ -76,7 +82,9 @@ class ChannelConfig:
     burst_length
         Frames per loss burst.
     bit_error_rate
-        Probability a transmission attempt is hit by a wire bit error (error frame and retransmission).
+        Bit error rate on the wire: probability that one bit is flipped (error frame and retransmission; an
+        attempt of ``W`` bits fails with ``1 - (1 - bit_error_rate)**W``, about ``2e-5 * 110 = 0.22 %`` for
+        2e-5 and a 110-bit frame).
     payload_fault_rate
         Probability a delivered frame has one payload bit flipped.
     seed
@@ -251,11 +259,21 @@ class Channel:
         if cfg.payload_fault_rate and f.msg.dlc and rnd() < cfg.payload_fault_rate:
             f.fault_bit = self._rng.randrange(8 * f.msg.dlc)
         if cfg.bit_error_rate:
-            errors = []
             wire_bits = f.bits - IFS_BITS
-            while len(errors) < MAX_ATTEMPTS and rnd() < cfg.bit_error_rate:
-                errors.append(self._rng.randint(1, wire_bits))
+            p_attempt = 1.0 - (1.0 - cfg.bit_error_rate) ** wire_bits
+            errors = []
+            while len(errors) < MAX_ATTEMPTS and rnd() < p_attempt:
+                errors.append(self._first_error_bit(p_attempt, wire_bits))
             f.errors = tuple(errors)
+
+    def _first_error_bit(self, p_attempt: float, wire_bits: int) -> int:
+        """First errored bit (1..wire_bits) of an attempt known to be hit: inverse CDF of the truncated geometric
+        law, ``P(K <= k) = (1 - (1 - ber)**k) / p_attempt``."""
+        ber = self.config.bit_error_rate
+        if ber >= 1.0:
+            return 1
+        k = math.ceil(math.log1p(-self._rng.random() * p_attempt) / math.log1p(-ber))
+        return min(max(k, 1), wire_bits)
 
     # -- the planner -----------------------------------------------------------------------------------------
     def _run(self, st: _BusState, limit: float, commit: bool) -> float:

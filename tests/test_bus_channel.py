@@ -137,19 +137,34 @@ def test_burst_loss_fraction_and_burst_lengths() -> None:
     assert all(r % length == 0 for r in runs)  # bursts only, each exactly burst_length (adjacent ones merge)
 
 
-def test_wire_bit_errors_cost_retransmissions_and_time() -> None:
-    n, p = 10_000, 0.1
-    ch, _ = _independent_traffic(ChannelConfig(latency_s=0.0, bit_error_rate=p, seed=11), n)
-    # attempts per frame are geometric: expected failures p / (1 - p)
-    expect = p / (1 - p) * n
-    assert abs(ch.retransmissions - expect) <= 4 * math.sqrt(n * p) / (1 - p)
-    assert ch.frames_delivered == n and ch.frames_dropped == 0
-    clean, _ = _independent_traffic(ChannelConfig(latency_s=0.0, seed=11), n)
-    extra = ch.busy_time_s - clean.busy_time_s
-    # each aborted attempt wastes between 1 + 17 bits and a whole frame + 17 bits
-    bits = frame_bits(LAYOUT.encoder_id, bytes(7))
-    assert ch.retransmissions * (1 + ERROR_FRAME_BITS) / 1e6 <= extra
-    assert extra <= ch.retransmissions * (bits + 40 + ERROR_FRAME_BITS) / 1e6
+def _first_error_bit_mean(ber: float, wire_bits: int) -> float:
+    """E[position of the first errored bit | the attempt has one], bits independent with probability ``ber``."""
+    p = 1 - (1 - ber) ** wire_bits
+    return sum(k * ber * (1 - ber) ** (k - 1) for k in range(1, wire_bits + 1)) / p
+
+
+@pytest.mark.parametrize("ber", [2e-4, 5e-3])
+def test_wire_bit_errors_per_bit_cost_retransmissions_and_time(ber: float) -> None:
+    n, data = 10_000, bytes(7)
+    wire = frame_bits(LAYOUT.encoder_id, data) - 3  # SOF through EOF, stuff bits included
+    p = 1 - (1 - ber) ** wire  # an attempt fails if any of its bits is hit
+    cfg = ChannelConfig(latency_s=0.0, bit_error_rate=ber, seed=11)
+    ch, clean = Channel(cfg), Channel(ChannelConfig(latency_s=0.0, seed=11))
+    for k in range(n):  # 1 ms apart: no queueing, and even 32 attempts fit
+        for c in (ch, clean):
+            c.pop_due(k * 1e-3)
+            c.submit(k * 1e-3, _msg(LAYOUT.encoder_id, data), "plant")
+    ch.pop_due(n * 1e-3 + 1.0)
+    clean.pop_due(n * 1e-3 + 1.0)
+    # failed attempts per frame are geometric (truncation at 32 attempts negligible here: p <= 0.5)
+    expect, sd = n * p / (1 - p), math.sqrt(n * p) / (1 - p)
+    assert abs(ch.retransmissions - expect) <= 4 * sd
+    assert ch.frames_delivered + ch.frames_dropped == n and ch.frames_dropped <= 1
+    # each failed attempt occupies the bus up to and including its first errored bit, then 17 error-frame bits
+    extra_bits = (ch.busy_time_s - clean.busy_time_s) * cfg.bitrate
+    mean_k = extra_bits / ch.retransmissions - ERROR_FRAME_BITS
+    assert abs(mean_k - _first_error_bit_mean(ber, wire)) <= 4 * (wire / math.sqrt(12)) / math.sqrt(
+        ch.retransmissions)
     assert max(ch.latencies) > max(clean.latencies)
 
 
@@ -174,7 +189,7 @@ def test_payload_faults_are_caught_by_crc8() -> None:
 
 
 def test_same_seed_same_sequence() -> None:
-    cfg = ChannelConfig(jitter_s=30e-6, drop_rate=0.05, burst_drop_rate=0.01, bit_error_rate=0.05,
+    cfg = ChannelConfig(jitter_s=30e-6, drop_rate=0.05, burst_drop_rate=0.01, bit_error_rate=5e-4,
                         payload_fault_rate=0.05, seed=42)
 
     def trace(c: ChannelConfig) -> tuple:
@@ -226,7 +241,7 @@ def _logged_run(path: Path) -> tuple[list[can.Message], Channel, int]:
     log = CanLogWriter(path)
     original = log.write
     log.write = lambda m: (written.append(m), original(m))  # type: ignore[method-assign]
-    cfg = ChannelConfig(jitter_s=10e-6, drop_rate=0.05, bit_error_rate=0.05, seed=9)
+    cfg = ChannelConfig(jitter_s=10e-6, drop_rate=0.05, bit_error_rate=5e-4, seed=9)
     with LockstepLink(cfg, log=log) as link:
         etx, ftx = EncoderTx(LAYOUT), ForceTx(LAYOUT)
         for k in range(300):
