@@ -61,3 +61,41 @@ def test_a_refused_set_real_changes_nothing(raw_fmu: RawFmu) -> None:
     assert raw_fmu.set_real(c, [(vr["u"], 3.0), (vr["d"], float("inf"))]) == 3
     assert "input d = inf is not finite" in raw_fmu.messages[-1] and raw_fmu.get_real(c, ["u", "d"]) == [0.0, 0.0]
     raw_fmu.dll.fmi2FreeInstance(c)
+
+
+def _categories(*names: str) -> ctypes.Array:
+    return (ctypes.c_char_p * max(1, len(names)))(*(n.encode() for n in names))
+
+
+def test_set_debug_logging_validates_first_and_tracks_categories(raw_fmu: RawFmu) -> None:
+    """The observable logEvents message: the end stop changing in fmi2NewDiscreteStates (ME)."""
+    dll = raw_fmu.dll
+    c = raw_fmu.instantiate(ME, logging_on=False)
+    # resting against the +L stop, pushed into it; event mode after initialisation
+    raw_fmu.initialize(c, track_limit=0.3, x0=0.3, phi0=3.141592653589793, u=1.0)
+    info = ctypes.create_string_buffer(64)  # an fmi2EventInfo (5 ints and a double) with room to spare
+
+    def toggle(u: float) -> bool:
+        """Flip the stop (release or impact) with a new u; True if that was logged."""
+        n = len(raw_fmu.messages)
+        assert raw_fmu.set_real(c, {"u": u}) == 0 and dll.fmi2NewDiscreteStates(c, info) == 0
+        assert raw_fmu.get_real(c, ["at_stop"]) == [0.0 if u < 0 else 1.0]
+        return any("end stop" in m for m in raw_fmu.messages[n:])
+
+    assert dll.fmi2SetDebugLogging(c, 1, 1, _categories("noSuchCategory")) == 3
+    assert "unknown category noSuchCategory" in raw_fmu.messages[-1]
+    assert not toggle(-5.0)  # the refused call did not switch logging on
+    assert dll.fmi2SetDebugLogging(c, 1, 2, _categories("logEvents", "bogus")) == 3
+    assert not toggle(5.0)
+    assert dll.fmi2SetDebugLogging(c, 1, 1, _categories("logEvents")) == 0
+    assert toggle(-5.0)
+    assert dll.fmi2SetDebugLogging(c, 0, 0, None) == 0  # all off
+    assert not toggle(5.0)
+    assert dll.fmi2SetDebugLogging(c, 1, 1, _categories("logStatusError")) == 0  # errors only
+    assert not toggle(-5.0)
+    assert dll.fmi2SetDebugLogging(c, 1, 0, None) == 0  # all on
+    assert toggle(5.0)
+    assert dll.fmi2SetDebugLogging(c, 0, 1, _categories("logEvents")) == 0  # loggingOn = false: off
+    assert not toggle(-5.0)
+    assert dll.fmi2SetDebugLogging(c, 0, 1, _categories("nope")) == 3  # categories are checked when off too
+    raw_fmu.dll.fmi2FreeInstance(c)

@@ -29,7 +29,7 @@ typedef struct {
     fmi2CallbackFunctions cb;
     char *name;
     fmi2Type type;
-    int log_events;
+    unsigned log_on; /* debug logging: one bit per entry of log_categories */
     InstanceState state;
     double time;
     ModelData m;
@@ -43,10 +43,22 @@ typedef struct {
     ModelData m;
 } SavedState;
 
+/* The LogCategories of modelDescription.xml, in order. */
+static const char *const log_categories[] = {"logEvents", "logStatusError"};
+#define N_LOG_CATEGORIES (sizeof log_categories / sizeof log_categories[0])
+#define ALL_LOG_CATEGORIES ((1u << N_LOG_CATEGORIES) - 1u)
+
+/* The bit of a category name, 0 if unknown. */
+static unsigned category_bit(const char *name) {
+    for (size_t i = 0; name && i < N_LOG_CATEGORIES; i++)
+        if (!strcmp(name, log_categories[i])) return 1u << i;
+    return 0u;
+}
+
 static void log_msg(const Instance *inst, fmi2Status status, const char *category, const char *fmt, ...) {
     char buf[MSG_SIZE];
     va_list ap;
-    if (status == fmi2OK && !inst->log_events) return; /* errors and warnings are always reported */
+    if (status == fmi2OK && !(inst->log_on & category_bit(category))) return; /* errors are always reported */
     va_start(ap, fmt);
     vsnprintf(buf, sizeof buf, fmt, ap);
     va_end(ap);
@@ -98,14 +110,18 @@ const char *fmi2GetVersion(void) { return fmi2Version; }
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[]) {
     CHECK("fmi2SetDebugLogging", S_ANY);
-    inst->log_events = loggingOn ? 1 : 0;
-    for (size_t i = 0; i < nCategories; i++) {
-        if (!categories[i] || (strcmp(categories[i], "logEvents") && strcmp(categories[i], "logStatusError"))) {
+    if (nCategories && !categories) return fail(inst, "fmi2SetDebugLogging", "null argument");
+    unsigned bits = nCategories ? 0u : ALL_LOG_CATEGORIES; /* no categories: all of them */
+    for (size_t i = 0; i < nCategories; i++) { /* all checked before anything changes */
+        const unsigned bit = category_bit(categories[i]);
+        if (!bit) {
             log_msg(inst, fmi2Error, "logStatusError", "fmi2SetDebugLogging: unknown category %s",
                     categories[i] ? categories[i] : "(null)");
             return fmi2Error;
         }
+        bits |= bit;
     }
+    inst->log_on = loggingOn ? bits : 0u; /* on: exactly those categories; off: debug logging off */
     return fmi2OK;
 }
 
@@ -134,7 +150,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     strcpy(inst->name, name);
     inst->cb = *functions;
     inst->type = fmuType;
-    inst->log_events = loggingOn ? 1 : 0;
+    inst->log_on = loggingOn ? ALL_LOG_CATEGORIES : 0u;
     inst->state = S_INSTANTIATED;
     inst->time = 0.0;
     model_set_defaults(&inst->m);
