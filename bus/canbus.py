@@ -49,24 +49,52 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kwargs:
         raise BusError(f"cannot open CAN interface '{interface}' channel '{channel}' at {rate}: {detail}") from exc
 
 
+class _Sent:
+    """A frame on its way: when it was sent, by whom; ``open`` until delivered to the other node or expired."""
+
+    __slots__ = ("t", "sender", "open")
+
+    def __init__(self, t: float, sender: str) -> None:
+        self.t, self.sender, self.open = t, sender, True
+
+
 class RealtimeLink:
     """Both nodes of an in-process real-time run on a real python-can bus (``socketcan`` ``vcan0``, ...).
 
     The same interface as :class:`bus.channel.LockstepLink` for the master, but the bus itself does the timing:
     ``send`` puts the frame on the wire at once, and ``advance`` collects what each node's bus has received by
-    now (frames carry the interface's wall-clock timestamps). Latency is measured from the send to the
-    receive timestamp; bus load is computed from the exact length of every frame seen. Loss and corruption
-    are whatever the bus does: they show up as missing frames and as frames the receivers reject.
+    now (frames carry the interface's wall-clock timestamps). A received frame is matched to the oldest frame
+    sent with the same ID and payload by the other node (a FIFO per ``(id, payload)``), and its latency is
+    the receive timestamp minus that send time. A sent frame not received within ``expiry_s`` is counted in
+    ``channel.frames_dropped`` (and forgotten, so it cannot lend its send time to a later identical frame);
+    at :meth:`shutdown` the frames that have arrived are counted as delivered and the rest as dropped, so
+    afterwards ``frames_sent == frames_delivered + frames_dropped``. Bus load is computed from the exact
+    length of every frame received. Corruption is whatever the bus does: frames the receivers reject.
+
+    Parameters
+    ----------
+    interface, channel, bitrate
+        As :func:`open_bus`, for both nodes' buses.
+    expiry_s
+        Time after which an undelivered frame counts as lost, s.
     """
 
     polls = True  # deliveries are not known in advance: the master polls at every event
 
-    def __init__(self, interface: str, channel: str, bitrate: int | None = None) -> None:
+    def __init__(self, interface: str, channel: str, bitrate: int | None = None, *,
+                 expiry_s: float = 1.0) -> None:
+        from collections import deque
+
         from bus.channel import NODES, Delivery
 
+        if isinstance(expiry_s, bool) or not isinstance(expiry_s, (int, float)) or not (
+                math.isfinite(expiry_s) and expiry_s > 0):
+            raise BusError(f"expiry_s must be a positive finite time, got {expiry_s!r}")
         self._delivery = Delivery
         self.nodes = NODES
+        self.expiry_s = float(expiry_s)
         self._buses: dict[str, can.BusABC] = {}
+        self._closed = False
         try:
             for node in NODES:
                 self._buses[node] = open_bus(interface, channel, bitrate)
@@ -74,7 +102,8 @@ class RealtimeLink:
             self.shutdown()
             raise
         self.channel = _RealtimeStats(bitrate or 1_000_000)
-        self._sent: dict[tuple[int, bytes], tuple[float, str]] = {}
+        self._sent: dict[tuple[int, bytes], deque[_Sent]] = {}
+        self._in_flight: deque[tuple[_Sent, tuple[int, bytes]]] = deque()  # in send order, for the expiry
         self._log: Any = None
         self._log_node = "controller"
 
@@ -92,9 +121,16 @@ class RealtimeLink:
     def send(self, node: str, t: float, msg: can.Message) -> None:
         """Node ``node`` transmits ``msg`` now (``t`` is the schedule's time, kept for the latency)."""
         import time
+        from collections import deque
 
         now = time.time()
-        self._sent[(msg.arbitration_id, bytes(msg.data))] = (now, node)
+        key = (msg.arbitration_id, bytes(msg.data))
+        entry = _Sent(now, node)
+        fifo = self._sent.get(key)
+        if fifo is None:
+            fifo = self._sent[key] = deque()
+        fifo.append(entry)
+        self._in_flight.append((entry, key))
         self._buses[node].send(msg)
         self.channel.frames_sent += 1
         if self._log is not None and node == self._log_node:
@@ -104,28 +140,71 @@ class RealtimeLink:
     def next_event_time(self) -> float:
         return math.inf
 
-    def advance(self, t: float) -> list[Any]:
-        """Every frame the nodes' buses have received so far, as deliveries (``msg`` as the bus returned it)."""
+    def _match(self, node: str, key: tuple[int, bytes]) -> _Sent | None:
+        """The oldest open frame with ``key`` sent by a node other than ``node``; closed and unlinked."""
+        fifo = self._sent.get(key)
+        if not fifo:
+            return None
+        for i, entry in enumerate(fifo):
+            if entry.sender != node:
+                del fifo[i]
+                if not fifo:
+                    del self._sent[key]
+                entry.open = False
+                return entry
+        return None
+
+    def _expire(self, before: float) -> None:
+        """Count as dropped the frames sent before ``before`` that were never delivered."""
+        flight = self._in_flight
+        while flight and (not flight[0][0].open or flight[0][0].t < before):
+            entry, key = flight.popleft()
+            if entry.open:
+                entry.open = False
+                fifo = self._sent[key]
+                fifo.remove(entry)
+                if not fifo:
+                    del self._sent[key]
+                self.channel.frames_dropped += 1
+
+    def _collect(self, t: float, out: list[Any] | None) -> None:
         from bus.timing import frame_bits
 
-        out = []
         stats = self.channel
         for node, bus in self._buses.items():
             while (msg := bus.recv(0)) is not None:
-                if msg.is_error_frame:
-                    continue
-                sent = self._sent.pop((msg.arbitration_id, bytes(msg.data)), None)
-                if sent is not None and sent[1] == node:
-                    continue  # our own frame echoed back
-                latency = msg.timestamp - sent[0] if sent is not None else 0.0
-                out.append(self._delivery(msg, sent[1] if sent else "?", node, t - latency, latency))
+                if msg.is_error_frame or not msg.is_rx:
+                    continue  # error frames; our own frames echoed back
+                sent = self._match(node, (msg.arbitration_id, bytes(msg.data)))
+                if sent is None:
+                    continue  # not one of ours (another device on the bus), or already expired
+                latency = msg.timestamp - sent.t
                 stats.on_frame(latency, frame_bits(msg.arbitration_id, bytes(msg.data)))
+                if out is None:
+                    continue
+                out.append(self._delivery(msg, sent.sender, node, t - latency, latency))
                 if self._log is not None and node == self._log_node:
-                    msg.is_rx = True
                     self._log.on_message_received(msg)
+
+    def advance(self, t: float) -> list[Any]:
+        """Every frame the nodes' buses have received so far, as deliveries (``msg`` as the bus returned it)."""
+        import time
+
+        out: list[Any] = []
+        self._collect(t, out)
+        self._expire(time.time() - self.expiry_s)
         return out
 
     def shutdown(self) -> None:
+        """Count what has arrived as delivered and the rest as dropped, then shut the buses down; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if hasattr(self, "_in_flight"):
+            try:
+                self._collect(0.0, None)
+            finally:
+                self._expire(math.inf)
         for bus in self._buses.values():
             bus.shutdown()
 
@@ -139,14 +218,14 @@ class RealtimeLink:
 class _RealtimeStats:
     """The channel counters the master reports, measured on a real bus."""
 
-    frames_dropped = 0  # not observable from one end: losses show as missing frames and controller timeouts
-    frames_corrupted = 0
-    retransmissions = 0
+    frames_corrupted = 0  # not observable here: a corrupted frame shows as one the receiver rejects
+    retransmissions = 0  # done by the controllers, invisible to python-can
 
     def __init__(self, bitrate: int) -> None:
         self._bit_s = 1.0 / bitrate
         self.frames_sent = 0
         self.frames_delivered = 0
+        self.frames_dropped = 0
         self.busy_time_s = 0.0
         self.latencies: list[float] = []
 
