@@ -74,6 +74,8 @@ def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
             if not (cond == "paper" and exp == "observers_disturbed"):
                 tasks += [("case", runs.run_and_measure, (cond, case, d)) for case in cases]
     tasks += [("case", runs.run_and_measure, (runs.LIKE_FIRMWARE, case, d)) for case in runs.EXPERIMENTS["observers"]]
+    tasks += [("seed", runs.measure_seed, ("realistic_rig", case, d, seed))
+              for case in runs.EXPERIMENTS["observers_disturbed"] for seed in runs.SPREAD_SEEDS]
     for law, observer in SWEPT:
         for key in ("bus.latency_s", "sensor.encoder_cpr"):
             tasks.append(("sweep", runs.stability_limit, (law, key, settings[key], d, observer)))
@@ -167,6 +169,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     from controller.design import cached_design
     from hil import paper_explain
     from hil.paper_claims import evaluate
+    from hil.paper_disturbance import disturbance_effect, seed_spread
     from hil.paper_figures import paper_figures
     from hil.paper_record import write_recording
     from hil.paper_report import paper_json, render_report
@@ -184,6 +187,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     traces: dict[str, Any] = {c: {e: {} for e in runs.EXPERIMENTS} for c in runs.CONDITIONS}
     sweeps: dict[str, dict[str, Any]] = {_sweep_name(law, obs): {} for law, obs in SWEPT}
     extra_metrics: dict[str, Any] = {}
+    by_seed: dict[str, dict[int, Any]] = {c.name: {} for c in runs.EXPERIMENTS["observers_disturbed"]}
     like: dict[str, Any] = {"metrics": {e: {} for e in runs.EXPERIMENTS}, "traces": {e: {} for e in runs.EXPERIMENTS}}
     for kind, res in _execute(_tasks(settings), workers, progress):
         if kind == "case":
@@ -191,11 +195,15 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
             m_to, tr_to = (like["metrics"], like["traces"]) if cond == runs.LIKE_FIRMWARE else (metrics[cond], traces[cond])
             m_to[case.experiment][case.name] = m
             tr_to[case.experiment][case.name] = tr
+        elif kind == "seed":
+            by_seed[res[0]][res[1]] = res[2]
         elif kind == "sweep":
             sweeps[_sweep_name(res["law"], res["observer"])][res["key"]] = res
         else:
             extra_metrics[res[0]] = res[1]
 
+    for obs, m in metrics["realistic_rig"]["observers_disturbed"].items():
+        by_seed[obs][runs.SEED] = m
     tables = {"table2": {c: table2(metrics[c]["controllers"]) for c in runs.CONDITIONS},
               "table3": {c: table3(metrics[c]) for c in runs.CONDITIONS}}
     results: dict[str, Any] = {
@@ -203,6 +211,8 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
         "agreement": _agreement(metrics, traces, like, settings["duration_s"]),
         "like_firmware_metrics": {e: m for e, m in like["metrics"].items() if m},
     }
+    results["seeds"] = seed_spread(by_seed)
+    results["disturbance"] = disturbance_effect(metrics, runs.NOISE_POWER, runs.NOISE_SAMPLE_S)
     results["extras"] = paper_explain.explain(metrics, extra_metrics, cached_design())
     results["realistic_text"] = paper_explain.realistic_changes(results)
     for exp in runs.EXPERIMENTS:

@@ -1,8 +1,9 @@
 """The paper's claims, each turned into a test on the figures of merit of one condition's runs.
 
 A claim's verdict is computed, never written down: ``evaluate(metrics)`` takes ``metrics[experiment][case]``
-(as built by :func:`hil.paper_tables.case_metrics`) and returns True (confirmed), False (not confirmed) or None
-(undecidable: a figure is missing, for example a signal that never settles), with the numbers it compared.
+(as built by :func:`hil.paper_tables.case_metrics`) and returns, with the numbers it compared, one of
+``confirmed``, ``not confirmed``, ``no measurable difference`` (a claimed ordering whose two figures differ by
+less than :data:`SIGNIFICANCE`) or ``undecided`` (a figure is missing, for example a signal that never settles).
 """
 from __future__ import annotations
 
@@ -12,13 +13,25 @@ from typing import Callable, Mapping
 Metrics = Mapping[str, Mapping[str, Mapping[str, object]]]
 ABOUT = 0.25  # "about 5.5 s": within 25%
 SIMILAR = 0.25  # "similar" settling times: differ by less than 25% of the larger
+# An ordering "a < b" is only measured when a and b differ by at least 1% of the larger. Below that the
+# difference is smaller than what does not belong to the controllers or observers: the disturbance's seed moves
+# the RMS and maximum errors by up to about 0.2% (5 seeds, measured in every run: report section "Seeds"), and
+# the ideal rig moves the figures of merit by up to about 1% from condition 1 (the agreement check).
+SIGNIFICANCE = 0.01
+
+CONFIRMED, NOT_CONFIRMED = "confirmed", "not confirmed"
+NO_DIFFERENCE, UNDECIDED = "no measurable difference", "undecided"
+# Combining parts: one part against the claim refutes it, a missing figure leaves it open, a part below the
+# threshold leaves the ordering unmeasured; only when every part holds is the claim confirmed.
+_PRECEDENCE = (NOT_CONFIRMED, UNDECIDED, NO_DIFFERENCE, CONFIRMED)
+VERDICTS = _PRECEDENCE
 
 
 @dataclass(frozen=True)
 class Claim:
     id: str
     text: str
-    test: Callable[[Metrics], tuple[bool | None, str]]
+    test: Callable[[Metrics], tuple[str, str]]
 
 
 def _get(m: Metrics, exp: str, case: str, key: str) -> float | None:
@@ -30,23 +43,34 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.4g}"
 
 
-def _all(parts: list[tuple[bool | None, str]]) -> tuple[bool | None, str]:
-    verdicts = [p[0] for p in parts]
-    verdict = False if False in verdicts else (None if None in verdicts else True)
+def _word(ok: bool | None) -> str:
+    return UNDECIDED if ok is None else (CONFIRMED if ok else NOT_CONFIRMED)
+
+
+def _all(parts: list[tuple[str, str]]) -> tuple[str, str]:
+    verdicts = {p[0] for p in parts}
+    verdict = next(v for v in _PRECEDENCE if v in verdicts)
     return verdict, "; ".join(p[1] for p in parts)
 
 
-def _less(a: float | None, b: float | None, what: str) -> tuple[bool | None, str]:
+def relative_gap(a: float, b: float) -> float:
+    """|a - b| relative to the larger magnitude (0 when both are 0)."""
+    scale = max(abs(a), abs(b))
+    return 0.0 if scale == 0 else abs(a - b) / scale
+
+
+def _less(a: float | None, b: float | None, what: str) -> tuple[str, str]:
+    """The claimed ordering a < b, measured only when a and b differ by at least ``SIGNIFICANCE``."""
     if a is None or b is None:
-        return None, f"{what}: {_fmt(a)} vs {_fmt(b)}"
-    text = f"{what}: {_fmt(a)} {'<' if a < b else '>='} {_fmt(b)}"
-    if _fmt(a) == _fmt(b) and a != b and a != 0:  # equal to 4 digits: say by how little they differ
-        text += f" (differ by {(b - a) / abs(a):+.1e} relative)"
-    return a < b, text
+        return UNDECIDED, f"{what}: {_fmt(a)} vs {_fmt(b)}"
+    gap = relative_gap(a, b)
+    if gap < SIGNIFICANCE:
+        return NO_DIFFERENCE, f"{what}: {_fmt(a)} ~ {_fmt(b)} (differ by {gap:.1e} relative, below {SIGNIFICANCE:.0%})"
+    return _word(a < b), f"{what}: {_fmt(a)} {'<' if a < b else '>'} {_fmt(b)} ({100 * gap:.2g}% apart)"
 
 
-def _integrated_fastest(signal: str) -> Callable[[Metrics], tuple[bool | None, str]]:
-    def test(m: Metrics) -> tuple[bool | None, str]:
+def _integrated_fastest(signal: str) -> Callable[[Metrics], tuple[str, str]]:
+    def test(m: Metrics) -> tuple[str, str]:
         key = f"settling_time_{signal}_s"
         mine = _get(m, "controllers", "integrated", key)
         return _all([_less(mine, _get(m, "controllers", other, key), f"{signal} settling integrated vs {other}")
@@ -54,19 +78,19 @@ def _integrated_fastest(signal: str) -> Callable[[Metrics], tuple[bool | None, s
     return test
 
 
-def _hoicd_lower(stat: str) -> Callable[[Metrics], tuple[bool | None, str]]:
-    def test(m: Metrics) -> tuple[bool | None, str]:
+def _hoicd_lower(stat: str) -> Callable[[Metrics], tuple[str, str]]:
+    def test(m: Metrics) -> tuple[str, str]:
         return _all([_less(_get(m, exp, "hoicd", stat), _get(m, exp, "eso", stat), f"{stat} {exp} hoicd vs eso")
                      for exp in ("observers", "observers_disturbed")])
     return test
 
 
-def _eso_faster(m: Metrics) -> tuple[bool | None, str]:
+def _eso_faster(m: Metrics) -> tuple[str, str]:
     return _less(_get(m, "observers", "eso", "response_s"), _get(m, "observers", "hoicd", "response_s"),
                  "response time eso vs hoicd")
 
 
-def _eso_larger_excursions(m: Metrics) -> tuple[bool | None, str]:
+def _eso_larger_excursions(m: Metrics) -> tuple[str, str]:
     parts = []
     for exp in ("observers", "observers_disturbed"):
         for key in ("overshoot_x_m", "undershoot_phi_rad"):
@@ -76,43 +100,43 @@ def _eso_larger_excursions(m: Metrics) -> tuple[bool | None, str]:
     return _all(parts)
 
 
-def _disturbance_increases_errors(m: Metrics) -> tuple[bool | None, str]:
+def _disturbance_increases_errors(m: Metrics) -> tuple[str, str]:
     return _all([_less(_get(m, "observers", obs, stat), _get(m, "observers_disturbed", obs, stat),
                        f"{stat} {obs} without vs with")
                  for obs in ("hoicd", "eso") for stat in ("rms_error", "max_error")])
 
 
-def _both_stabilise_with_disturbance(m: Metrics) -> tuple[bool | None, str]:
+def _both_stabilise_with_disturbance(m: Metrics) -> tuple[str, str]:
     flags = {obs: bool(m["observers_disturbed"][obs]["stabilized"]) for obs in ("hoicd", "eso")}
-    return all(flags.values()), ", ".join(f"{obs} stabilised: {flag}" for obs, flag in flags.items())
+    return _word(all(flags.values())), ", ".join(f"{obs} stabilised: {flag}" for obs, flag in flags.items())
 
 
-def _settle_near_published(m: Metrics) -> tuple[bool | None, str]:
-    parts: list[tuple[bool | None, str]] = []
+def _settle_near_published(m: Metrics) -> tuple[str, str]:
+    parts: list[tuple[str, str]] = []
     for exp in ("observers", "observers_disturbed"):
         for obs in ("hoicd", "eso"):
             for signal, target in (("x", 5.5), ("phi", 4.0)):
                 v = _get(m, exp, obs, f"settling_time_{signal}_s")
                 ok = None if v is None else abs(v - target) <= ABOUT * target
-                parts.append((ok, f"{signal} {exp} {obs}: {_fmt(v)} s vs about {target} s"))
+                parts.append((_word(ok), f"{signal} {exp} {obs}: {_fmt(v)} s vs about {target} s"))
     return _all(parts)
 
 
-def _observers_similar_settling(m: Metrics) -> tuple[bool | None, str]:
-    parts: list[tuple[bool | None, str]] = []
+def _observers_similar_settling(m: Metrics) -> tuple[str, str]:
+    parts: list[tuple[str, str]] = []
     for exp in ("observers", "observers_disturbed"):
         for signal in ("x", "phi"):
             h = _get(m, exp, "hoicd", f"settling_time_{signal}_s")
             e = _get(m, exp, "eso", f"settling_time_{signal}_s")
             ok = None if h is None or e is None else abs(h - e) < SIMILAR * max(h, e)
-            parts.append((ok, f"{signal} {exp}: hoicd {_fmt(h)} s, eso {_fmt(e)} s"))
+            parts.append((_word(ok), f"{signal} {exp}: hoicd {_fmt(h)} s, eso {_fmt(e)} s"))
     return _all(parts)
 
 
-def _integrated_stable(m: Metrics) -> tuple[bool | None, str]:
+def _integrated_stable(m: Metrics) -> tuple[str, str]:
     runs = [("controllers", "integrated"), ("observers", "hoicd"), ("observers", "eso")]
     flags = [bool(m[exp][case]["stabilized"]) for exp, case in runs]
-    return all(flags), ", ".join(f"{exp}/{case}: {flag}" for (exp, case), flag in zip(runs, flags))
+    return _word(all(flags)), ", ".join(f"{exp}/{case}: {flag}" for (exp, case), flag in zip(runs, flags))
 
 
 CLAIMS: tuple[Claim, ...] = (
@@ -140,22 +164,17 @@ CLAIMS: tuple[Claim, ...] = (
 )
 
 
-def verdict_word(verdict: bool | None) -> str:
-    return {True: "confirmed", False: "not confirmed", None: "undecided"}[verdict]
-
-
 def evaluate(metrics_by_condition: Mapping[str, Metrics]) -> list[dict[str, object]]:
     """Every claim with its verdict and evidence under each condition.
 
     Returns
     -------
-    list of ``{"id", "claim", "verdicts": {condition: "confirmed" | "not confirmed" | "undecided"},
-    "evidence": {condition: str}}``.
+    list of ``{"id", "claim", "verdicts": {condition: one of VERDICTS}, "evidence": {condition: str}}``.
     """
     out = []
     for claim in CLAIMS:
         results = {cond: claim.test(m) for cond, m in metrics_by_condition.items()}
         out.append({"id": claim.id, "claim": claim.text,
-                    "verdicts": {c: verdict_word(v) for c, (v, _) in results.items()},
+                    "verdicts": {c: v for c, (v, _) in results.items()},
                     "evidence": {c: text for c, (_, text) in results.items()}})
     return out

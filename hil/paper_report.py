@@ -24,6 +24,8 @@ def paper_json(results: Mapping[str, Any]) -> dict[str, Any]:
         "agreement_paper_vs_ideal_rig": results["agreement"],
         "metrics_paper_hoicd_x_dot": results["like_firmware_metrics"],
         "stability_limits": results["sweeps"],
+        "seed_spread": results["seeds"],
+        "disturbance_effect": {k: v for k, v in results["disturbance"].items() if k != "text"},
         "explanations": results["extras"],
         "metrics": results["metrics"],
         "settings": results["settings"],
@@ -66,6 +68,27 @@ def _table3_lines(t3: Mapping[str, Any]) -> list[str]:
     cells = [(f"{row}, {col}", {c: t3[c][row][col] for c in CONDITIONS}) for row in TABLE3_ROWS
              for col in TABLE3_COLUMNS]
     return _cells_table("Table 3 cell", cells)
+
+
+def _threshold_text(results: Mapping[str, Any]) -> str:
+    from hil.paper_claims import NO_DIFFERENCE, SIGNIFICANCE
+    from hil.paper_disturbance import ERROR_FIGURES
+
+    figs = results["seeds"]["figures"]
+    seed = [figs[f][o]["spread"] for f in ERROR_FIGURES for o in ("hoicd", "eso")]
+    rig = [r["max_rel_cell"] for r in results["agreement"]["runs"].values() if r["max_rel_cell"] is not None]
+    return (f"A claimed ordering (a < b) is measured only when the two figures differ by at least "
+            f"{SIGNIFICANCE:.0%} of the larger; below that the verdict is **{NO_DIFFERENCE}**, and a claim "
+            "made of several comparisons takes the weakest part's verdict (not confirmed, then undecided, then no "
+            f"measurable difference, then confirmed). Why {SIGNIFICANCE:.0%}: the seed of the disturbance moves the "
+            f"RMS and maximum errors by up to {_pct_plain(None if None in seed else max(seed))} (section "
+            "\"Seeds\" below), and the ideal rig moves the figures of merit from condition 1 by up to "
+            f"{_pct_plain(max(rig) if rig else None)} (the agreement check above): a smaller difference between two "
+            "runs says nothing about the controllers or the observers.")
+
+
+def _pct_plain(v: Any) -> str:
+    return "n/a" if v is None else f"{100 * float(v):.2g}%"
 
 
 def _claims_lines(claims: list[dict[str, Any]]) -> list[str]:
@@ -149,6 +172,8 @@ def _defaults_text() -> str:
 
 def render_report(results: Mapping[str, Any]) -> str:
     """The whole report.md."""
+    from hil.paper_disturbance import seed_lines
+
     s, ex = results["settings"], results["extras"]
     lines = [
         "# Reproduction of \"An Integrated Controller For Stabilizing An Inverted Pendulum\"",
@@ -202,11 +227,19 @@ def render_report(results: Mapping[str, Any]) -> str:
         "",
         "## The paper's claims",
         "",
+        _threshold_text(results),
+        "",
         *_claims_lines(results["claims"]),
+        "",
+        "### Seeds",
+        "",
+        *seed_lines(results["seeds"]),
         "",
         "## Why our numbers differ from the paper's",
         "",
         *ex["text"],
+        "",
+        *results["disturbance"]["text"],
         "",
         "## What the realistic rig changes",
         "",

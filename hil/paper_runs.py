@@ -66,17 +66,21 @@ EXPERIMENTS: dict[str, tuple[Case, ...]] = {
 }
 
 
-def disturbance_signal(duration_s: float):
+SPREAD_SEEDS = (1, 2, 3, 4)  # with SEED: five realisations of the disturbance, for the spread between seeds
+
+
+def disturbance_signal(duration_s: float, seed: int = SEED):
     """The disturbance d(t) shared by every condition: the rig's own generator, seed and hold time."""
     from hil.disturbance import HeldSignal, white_noise_samples
 
-    return HeldSignal(white_noise_samples(NOISE_POWER, NOISE_SAMPLE_S, duration_s, SEED), NOISE_SAMPLE_S)
+    return HeldSignal(white_noise_samples(NOISE_POWER, NOISE_SAMPLE_S, duration_s, seed), NOISE_SAMPLE_S)
 
 
-def scenario_overrides(condition: str, case: Case, duration_s: float, **extra: Any) -> dict[str, Any]:
+def scenario_overrides(condition: str, case: Case, duration_s: float, seed: int = SEED,
+                       **extra: Any) -> dict[str, Any]:
     """The scenario keys of a rig condition for one case (``extra`` wins, e.g. a swept latency)."""
     over: dict[str, Any] = {
-        "run.duration_s": duration_s, "run.seed": SEED, "run.progress": False, "plant.phi0": PHI0,
+        "run.duration_s": duration_s, "run.seed": seed, "run.progress": False, "plant.phi0": PHI0,
         "controller.law": case.law, "controller.observer": case.observer, "controller.observer_init": "zero",
         "disturbance.kind": "white" if case.disturbed else "none",
         "disturbance.power": NOISE_POWER, "disturbance.sample_s": NOISE_SAMPLE_S,
@@ -88,20 +92,20 @@ def scenario_overrides(condition: str, case: Case, duration_s: float, **extra: A
     return over
 
 
-def run_case(condition: str, case: Case, duration_s: float, **extra: Any) -> dict[str, np.ndarray]:
+def run_case(condition: str, case: Case, duration_s: float, seed: int = SEED, **extra: Any) -> dict[str, np.ndarray]:
     """Run one case under one condition and return its trace (``TRACE_KEYS``, one row per sample or tick).
 
-    ``extra`` are scenario overrides for the rig conditions, or ``observer_init`` / ``params`` /
-    ``cart_velocity`` for ``paper``; ``LIKE_FIRMWARE`` is ``paper`` with ``cart_velocity="hoicd"``.
+    ``seed`` is the disturbance's; ``extra`` are scenario overrides for the rig conditions, or ``observer_init``
+    / ``params`` / ``cart_velocity`` for ``paper``; ``LIKE_FIRMWARE`` is ``paper`` with ``cart_velocity="hoicd"``.
     """
     if condition == LIKE_FIRMWARE:
-        return _run_reference(case, duration_s, cart_velocity="hoicd", **extra)
+        return _run_reference(case, duration_s, seed, cart_velocity="hoicd", **extra)
     if condition == "paper":
-        return _run_reference(case, duration_s, **extra)
+        return _run_reference(case, duration_s, seed, **extra)
     from hil.master import run_scenario
     from hil.scenario import load_scenario
 
-    result = run_scenario(load_scenario(None, scenario_overrides(condition, case, duration_s, **extra)),
+    result = run_scenario(load_scenario(None, scenario_overrides(condition, case, duration_s, seed, **extra)),
                           None, record=False)
     tr = result.trace
     trace = {k: np.asarray(tr[k], float) for k in TRACE_KEYS if k != "u"}
@@ -109,13 +113,13 @@ def run_case(condition: str, case: Case, duration_s: float, **extra: Any) -> dic
     return trace
 
 
-def _run_reference(case: Case, duration_s: float, observer_init: str = "zero", params: Any = None,
+def _run_reference(case: Case, duration_s: float, seed: int, observer_init: str = "zero", params: Any = None,
                    cart_velocity: str = "exact") -> dict[str, np.ndarray]:
     from controller.simulate import simulate_closed_loop
 
     out = simulate_closed_loop(
         case.law, case.observer, phi0=PHI0, x0=0.0, duration=duration_s, params=params,
-        d_fn=disturbance_signal(duration_s) if case.disturbed else None, observer_init=observer_init,
+        d_fn=disturbance_signal(duration_s, seed) if case.disturbed else None, observer_init=observer_init,
         sample_dt=REFERENCE_DT, cart_velocity=cart_velocity)
     return {k: np.asarray(out[k], float) for k in TRACE_KEYS}
 
@@ -126,6 +130,13 @@ def run_and_measure(condition: str, case: Case, duration_s: float) -> tuple[str,
 
     trace = run_case(condition, case, duration_s)
     return condition, case, case_metrics(trace), trace
+
+
+def measure_seed(condition: str, case: Case, duration_s: float, seed: int) -> tuple[str, int, dict]:
+    """Pool task: the metrics of a case with another seed of the disturbance, ``(case name, seed, metrics)``."""
+    from hil.paper_tables import case_metrics
+
+    return case.name, seed, case_metrics(run_case(condition, case, duration_s, seed))
 
 
 def stabilises(law: str, duration_s: float, observer: str = "none", **overrides: Any) -> bool:

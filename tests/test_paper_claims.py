@@ -30,8 +30,8 @@ def _metrics():
                         "ref11": _control(8.0, 4.6, 0.99, -0.12)},
         "observers": {"hoicd": _observer(2.1, 10.9, 0.4, over=0.7, under=-0.15),
                       "eso": _observer(6.5, 47.6, 0.08, over=0.8, under=-0.2)},
-        "observers_disturbed": {"hoicd": _observer(2.2, 11.0, 0.4, over=0.7, under=-0.15),
-                                "eso": _observer(7.0, 47.8, 0.08, over=0.8, under=-0.2)},
+        "observers_disturbed": {"hoicd": _observer(2.2, 11.2, 0.4, over=0.7, under=-0.15),
+                                "eso": _observer(7.0, 48.5, 0.08, over=0.8, under=-0.2)},
     }
 
 
@@ -80,6 +80,58 @@ def test_disturbance_and_stability_claims_follow_their_inputs():
     assert v["stable_with_disturbance"] == "not confirmed"
     assert v["settling_about_5_5_and_4"] == "not confirmed"
     assert v["observers_similar_settling"] == "not confirmed"
+
+
+def test_a_difference_below_the_threshold_is_no_measurable_difference():
+    from hil.paper_claims import NO_DIFFERENCE, SIGNIFICANCE
+
+    m = _metrics()
+    without = m["observers"]["eso"]["rms_error"]
+    m["observers_disturbed"]["eso"]["rms_error"] = without * (1 + 0.5 * SIGNIFICANCE)  # a rise below 1%
+    assert _verdicts(m)["disturbance_increases_errors"] == NO_DIFFERENCE
+    m["observers_disturbed"]["eso"]["rms_error"] = without * (1 - 0.5 * SIGNIFICANCE)  # nor a drop
+    assert _verdicts(m)["disturbance_increases_errors"] == NO_DIFFERENCE
+    m["observers_disturbed"]["eso"]["rms_error"] = without * (1 - 2 * SIGNIFICANCE)  # a measurable drop
+    assert _verdicts(m)["disturbance_increases_errors"] == "not confirmed"
+    m = _metrics()  # the excursions: 0.6817 vs 0.6619 (3% apart) is measured, 0.6817 vs 0.68 is not
+    m["observers"]["hoicd"]["overshoot_x_m"], m["observers"]["eso"]["overshoot_x_m"] = 0.6817, 0.6619
+    assert _verdicts(m)["eso_larger_excursions"] == "not confirmed"
+    m["observers"]["eso"]["overshoot_x_m"] = 0.68
+    assert _verdicts(m)["eso_larger_excursions"] == NO_DIFFERENCE
+    m["observers"]["eso"]["settling_time_x_s"] = None  # undecided outranks no measurable difference
+    m["controllers"]["lqr"]["settling_time_x_s"] = 3.6 * (1 + 0.5 * SIGNIFICANCE)
+    v = _verdicts(m)
+    assert v["eso_larger_excursions"] == NO_DIFFERENCE and v["integrated_fastest_x"] == NO_DIFFERENCE
+
+
+def test_papers_own_table_3_shows_only_the_eso_rms_rising_measurably():
+    from hil.paper_disturbance import disturbance_effect
+
+    m = _metrics()
+    for exp in ("observers", "observers_disturbed"):
+        for obs in ("hoicd", "eso"):
+            m[exp][obs]["tail_rms_error"] = 0.01 if exp == "observers" else 0.02
+    eff = disturbance_effect({"paper": m}, 0.01, 0.01)
+    assert eff["paper_changes"]["eso/rms_error"] == pytest.approx(7.0462 / 6.5751 - 1)
+    assert eff["paper_changes"]["hoicd/max_error"] == 0.0
+    assert eff["largest"]["paper"] == pytest.approx(7.0 / 6.5 - 1)
+    text = "\n".join(eff["text"])
+    assert "only eso/rms_error exceeds the threshold" in text and "measurable effect" in text
+
+
+def test_seed_spread_and_whether_the_order_survives_the_seed():
+    from hil.paper_disturbance import seed_lines, seed_spread
+
+    by_seed = {"hoicd": {s: {"rms_error": 1.0 + 1e-3 * s, "undershoot_phi_rad": -0.10 - 0.01 * s}
+                         for s in range(3)},
+               "eso": {s: {"rms_error": 2.0, "undershoot_phi_rad": -0.11} for s in range(3)}}
+    sp = seed_spread(by_seed)
+    assert sp["figures"]["rms_error"]["hoicd"]["spread"] == pytest.approx(2e-3 / 1.002)
+    assert sp["figures"]["rms_error"]["order_kept"] is True
+    assert sp["figures"]["undershoot_phi_rad"]["hoicd"]["spread"] == pytest.approx(0.02 / 0.12)
+    assert sp["figures"]["undershoot_phi_rad"]["order_kept"] is False  # 0.10 < 0.11 < 0.12
+    assert sp["figures"]["settling_time_x_s"]["order_kept"] is None
+    assert "undershoot_phi_rad changes with the seed" in "\n".join(seed_lines(sp))
 
 
 def test_tables_carry_every_cell_and_the_relative_difference():
