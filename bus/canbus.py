@@ -9,6 +9,12 @@ import can
 from hil.errors import BusError
 
 
+#: Classical CAN (ISO 11898-1) runs at most 1 Mbit/s.
+MAX_CLASSICAL_BITRATE = 1_000_000
+#: Interfaces without a wire, where the bitrate is only a number (the lockstep channel model's "ideal rig").
+UNLIMITED_INTERFACES = frozenset({"virtual"})
+
+
 def known_interfaces() -> list[str]:
     """Interface names python-can accepts (``virtual``, ``socketcan``, ``pcan``, ``kvaser``, ``slcan``, ...)."""
     return sorted(can.interfaces.VALID_INTERFACES)
@@ -24,20 +30,25 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kwargs:
     channel
         Interface channel (``"vcan0"``, ``"can0"``, ``"PCAN_USBBUS1"``, a virtual channel name, ...).
     bitrate
-        Bit/s, passed to the interface when given (interfaces such as socketcan take it from the OS).
+        Bit/s, passed to the interface when given (interfaces such as socketcan take it from the OS); at most
+        1 Mbit/s except on ``virtual``.
     kwargs
         Further interface options.
 
     Raises
     ------
     BusError
-        Unknown interface, a bitrate the interface refuses, a missing device or driver.
+        Unknown interface, a bitrate above 1 Mbit/s on a real interface or one the interface refuses, a
+        missing device or driver.
     """
     known = known_interfaces()
     if interface not in known:
         raise BusError(f"unknown CAN interface '{interface}' (known: {', '.join(known)})")
     if bitrate is not None and (isinstance(bitrate, bool) or not isinstance(bitrate, int) or bitrate <= 0):
         raise BusError(f"CAN bitrate must be a positive integer, got {bitrate!r}")
+    if bitrate is not None and bitrate > MAX_CLASSICAL_BITRATE and interface not in UNLIMITED_INTERFACES:
+        raise BusError(f"CAN interface '{interface}' channel '{channel}': bitrate {bitrate} bit/s is above the "
+                       f"classical CAN maximum of 1 Mbit/s")
     options = dict(kwargs)
     if bitrate is not None:
         options["bitrate"] = bitrate

@@ -70,7 +70,9 @@ class ChannelConfig:
     Parameters
     ----------
     bitrate
-        Bus bitrate, bit/s.
+        Bus bitrate, bit/s. Classical CAN runs at most 1 Mbit/s and :func:`bus.canbus.open_bus` refuses more
+        on a real interface, but the model takes any positive rate on purpose: the paper's "ideal rig" runs it
+        at 100 Mbit/s to make frame times negligible.
     latency_s
         Fixed driver and processing delay added to every delivery, s.
     jitter_s

@@ -328,6 +328,25 @@ def test_open_bus_errors(monkeypatch: pytest.MonkeyPatch) -> None:
         open_bus("kvaser", "0", 123)
 
 
+def test_open_bus_refuses_bitrates_above_classical_can_on_real_interfaces(monkeypatch: pytest.MonkeyPatch) -> None:
+    opened = []
+    monkeypatch.setattr(can, "Bus", lambda **kwargs: opened.append(kwargs))  # would open the adapter
+    for interface in ("socketcan", "pcan", "kvaser", "slcan"):
+        with pytest.raises(BusError, match=rf"'{interface}'.*2000000 bit/s.*1 Mbit/s"):
+            open_bus(interface, "can0", 2_000_000)
+    assert opened == []
+    open_bus("socketcan", "can0", 1_000_000)  # the limit itself is fine
+    open_bus("virtual", "ideal-rig", 100_000_000)  # the model's 'ideal rig': no wire, no limit
+    assert [o["bitrate"] for o in opened] == [1_000_000, 100_000_000]
+
+
+def test_channel_model_may_run_faster_than_classical_can() -> None:
+    ch = Channel(ChannelConfig(bitrate=100_000_000, latency_s=0.0))
+    ch.submit(0.0, _msg(0x100, bytes(7)), "plant")
+    (d,) = _drain(ch)
+    assert d.latency == pytest.approx((frame_bits(0x100, bytes(7)) - 3) / 100e6, rel=1e-12)
+
+
 def test_open_bus_virtual() -> None:
     with open_bus("virtual", "bus-test-open", 500_000) as a, open_bus("virtual", "bus-test-open") as b:
         a.send(_msg(0x100, b"\x01"))
