@@ -103,7 +103,10 @@ class RawFmu:
         return list(vals)
 
     def close(self) -> None:
-        self.slave.freeLibrary()
+        """Unload the library (once; instances must have been freed with the raw fmi2FreeInstance)."""
+        if self.slave is not None:
+            self.slave.freeLibrary()
+            self.slave = None
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from hil.errors import ConfigError, FmuError
+from conftest import CS, ME, RawFmu
 from plant_fmu.wrapper import FmuPlant
 
 
@@ -94,27 +95,8 @@ def test_close_twice_and_temp_dir_removed(fmu_path: Path) -> None:
     assert not unzipdir.exists()
 
 
-class _Raw:
-    """An FMU2Slave with a logger that collects messages, for call-order checks."""
-
-    def __init__(self, fmu_path: Path, tmp: Path) -> None:
-        from fmpy import calloc, extract, free, read_model_description
-        from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
-
-        md = read_model_description(str(fmu_path))
-        self.messages: list[str] = []
-        self.cb = fmi2CallbackFunctions()
-        self.cb.logger = fmi2CallbackLoggerTYPE(lambda env, name, status, cat, msg: self.messages.append(msg.decode()))
-        self.cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self.cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        self.slave = FMU2Slave(guid=md.guid, unzipDirectory=str(extract(str(fmu_path), str(tmp))),
-                               modelIdentifier="CartPole", instanceName="raw")
-        self.dll = self.slave.dll  # status codes instead of FMPy's exceptions
-
-
-def test_calls_in_the_wrong_state_are_refused_and_logged(fmu_path: Path, tmp_path: Path) -> None:
-    raw = _Raw(fmu_path, tmp_path)
+def test_calls_in_the_wrong_state_are_refused_and_logged(raw_fmu: RawFmu) -> None:
+    raw = raw_fmu
     raw.slave.instantiate(callbacks=raw.cb)
     c, dll = ctypes.c_void_p(raw.slave.component), raw.dll  # a pointer even where FMPy set no argtypes
     assert dll.fmi2DoStep(c, 0.0, 1e-3, 0) == 3
@@ -133,11 +115,11 @@ def test_calls_in_the_wrong_state_are_refused_and_logged(fmu_path: Path, tmp_pat
     assert dll.fmi2Reset(c) == 0 and dll.fmi2EnterInitializationMode(c) == 0
     assert dll.fmi2ExitInitializationMode(c) == 0 and dll.fmi2DoStep(c, 0.0, 1e-3, 0) == 0
     assert dll.fmi2Terminate(c) == 0 and dll.fmi2DoStep(c, 1e-3, 1e-3, 0) == 3
-    raw.slave.freeInstance()  # FMPy's freeInstance also unloads the library
+    dll.fmi2FreeInstance(c)  # the raw call: FMPy's freeInstance would also unload the library
 
 
-def test_serialized_state_round_trips(fmu_path: Path, tmp_path: Path) -> None:
-    raw = _Raw(fmu_path, tmp_path)
+def test_serialized_state_round_trips(raw_fmu: RawFmu) -> None:
+    raw = raw_fmu
     s = raw.slave
     s.instantiate(callbacks=raw.cb)
     s.setupExperiment(startTime=0.0)
@@ -154,7 +136,7 @@ def test_serialized_state_round_trips(fmu_path: Path, tmp_path: Path) -> None:
     s.doStep(0.1, 0.1)  # time was restored too
     s.freeFMUstate(state)
     s.terminate()
-    s.freeInstance()
+    raw.dll.fmi2FreeInstance(ctypes.c_void_p(s.component))
 
 
 def _rss_kib() -> int:
@@ -162,26 +144,42 @@ def _rss_kib() -> int:
         return int(f.read().split()[1]) * 4096 // 1024
 
 
-def test_instantiate_free_cycles_leave_memory_flat(fmu_path: Path, tmp_path: Path) -> None:
-    raw = _Raw(fmu_path, tmp_path)
-    s, dll = raw.slave, raw.dll
+def test_instantiate_free_cycles_leave_memory_flat(raw_fmu: RawFmu) -> None:
+    """1,000 CS and ME life cycles (with FMU states got, serialized, set and freed): every block the FMU took
+    through allocateMemory is given back through freeMemory, and the process RSS stays flat."""
+    raw, dll = raw_fmu, raw_fmu.dll
+    size = ctypes.c_size_t()
 
-    def cycle() -> None:
-        s.instantiate(callbacks=raw.cb)
-        c = s.component
-        assert dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == 0
-        assert dll.fmi2EnterInitializationMode(c) == 0 and dll.fmi2ExitInitializationMode(c) == 0
-        assert dll.fmi2DoStep(c, 0.0, 1e-3, 0) == 0
-        state = ctypes.c_void_p()
-        assert dll.fmi2GetFMUstate(c, ctypes.byref(state)) == 0 and dll.fmi2FreeFMUstate(c, ctypes.byref(state)) == 0
+    def cycle(kind: int) -> None:
+        c = raw.instantiate(kind)
+        assert c.value, raw.messages[-1:]
+        raw.initialize(c, phi0=0.3)
+        if kind == CS:
+            assert dll.fmi2DoStep(c, 0.0, 1e-3, 0) == 0
+        state, copy = ctypes.c_void_p(), ctypes.c_void_p()
+        assert dll.fmi2GetFMUstate(c, ctypes.byref(state)) == 0
+        assert dll.fmi2GetFMUstate(c, ctypes.byref(state)) == 0  # updates the state in place
+        assert dll.fmi2SerializedFMUstateSize(c, state, ctypes.byref(size)) == 0
+        blob = (ctypes.c_char * size.value)()
+        assert dll.fmi2SerializeFMUstate(c, state, blob, size) == 0
+        assert dll.fmi2DeSerializeFMUstate(c, blob, size, ctypes.byref(copy)) == 0
+        assert dll.fmi2SetFMUstate(c, copy) == 0
+        assert dll.fmi2FreeFMUstate(c, ctypes.byref(state)) == 0 and dll.fmi2FreeFMUstate(c, ctypes.byref(copy)) == 0
         assert dll.fmi2Terminate(c) == 0
         dll.fmi2FreeInstance(c)  # the raw call: FMPy's freeInstance would unload the library
 
-    for _ in range(200):  # warm up the allocator and FMPy's caches
-        cycle()
+    assert not raw.instantiate(CS, guid="{wrong}").value  # a refused instantiation allocates nothing
+    assert raw.allocations == 0
+    for _ in range(100):  # warm up the allocator and FMPy's caches
+        cycle(CS)
+        cycle(ME)
+    per_cycle = raw.allocations / 200
     before = _rss_kib()
-    for _ in range(1000):
-        cycle()
+    for _ in range(500):
+        cycle(CS)
+        cycle(ME)
     growth = _rss_kib() - before
-    s.freeLibrary()
+    # instance, its name and two FMU states per cycle, each given back
+    assert per_cycle == 4 and raw.allocations == 4 * 1200
+    assert raw.frees == raw.allocations and not raw.live and raw.foreign_frees == 0
     assert growth < 128, f"RSS grew by {growth} KiB over 1000 cycles"  # a leak of the instance alone is ~400 KiB
