@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import ctypes
+from pathlib import Path
 
 from conftest import CS, ME, RawFmu
 
@@ -99,3 +100,93 @@ def test_set_debug_logging_validates_first_and_tracks_categories(raw_fmu: RawFmu
     assert not toggle(-5.0)
     assert dll.fmi2SetDebugLogging(c, 0, 1, _categories("nope")) == 3  # categories are checked when off too
     raw_fmu.dll.fmi2FreeInstance(c)
+
+
+def _c_tables() -> dict:
+    """What the C sources declare: the ValueReference enum order, the variable table, GUID and sizes."""
+    import re
+
+    from plant_fmu.build import SOURCE_DIR
+
+    header = (SOURCE_DIR / "model.h").read_text()
+    source = (SOURCE_DIR / "cartpole.c").read_text()
+    body = re.search(r"typedef enum \{(.*?)\} ValueReference;", header, re.S).group(1)  # type: ignore[union-attr]
+    enum = [e.strip() for e in body.split(",") if e.strip()]
+    assert enum[-1] == "N_REALS"
+    table = {m[0]: (m[1], m[2], float(m[3])) for m in
+             re.findall(r'\[(VR_\w+)\]\s*=\s*\{"([^"]+)",\s*(KIND_\w+),\s*([-+.eE\d]+)\}', source)}
+    define = lambda name: re.search(rf'#define {name} (\S+)', header).group(1)  # type: ignore[union-attr] # noqa: E731
+    return {"enum": enum[:-1], "table": table, "guid": define("MODEL_GUID").strip('"'),
+            "n_states": int(define("N_STATES")), "n_indicators": int(define("N_EVENT_INDICATORS"))}
+
+
+# what each kind of the C table must be in the model description: causality, variability, initial
+KINDS = {"KIND_PARAMETER": {("parameter", "fixed", "exact")}, "KIND_INPUT": {("input", "continuous", None)},
+         "KIND_STATE": {("output", "continuous", "calculated")},
+         "KIND_DERIVED": {("local", "continuous", "calculated"), ("output", "discrete", "calculated")}}
+
+
+def test_model_description_matches_the_c_variable_table(raw_fmu: RawFmu, fmu_path: Path) -> None:
+    import zipfile
+    import xml.etree.ElementTree as ET
+
+    from plant_fmu.build import MODEL_DESCRIPTION
+
+    with zipfile.ZipFile(fmu_path) as zf:
+        shipped = zf.read("modelDescription.xml")
+    assert shipped == MODEL_DESCRIPTION.read_bytes()
+    root = ET.fromstring(shipped)
+    svs = root.find("ModelVariables").findall("ScalarVariable")  # type: ignore[union-attr]
+    c = _c_tables()
+    enum, table = c["enum"], c["table"]
+
+    assert root.get("guid") == c["guid"]
+    assert int(root.get("numberOfEventIndicators")) == c["n_indicators"]  # type: ignore[arg-type]
+    assert set(table) == set(enum) and len(svs) == len(enum)
+    for index, sv in enumerate(svs, start=1):
+        vr = int(sv.get("valueReference"))  # type: ignore[arg-type]
+        assert vr == index - 1, sv.get("name")  # value reference = index - 1, the enum order
+        name, kind, start = table[enum[vr]]
+        assert sv.get("name") == name
+        assert (sv.get("causality"), sv.get("variability"), sv.get("initial")) in KINDS[kind], name
+        real = sv.find("Real")
+        if kind in ("KIND_PARAMETER", "KIND_INPUT"):
+            assert float(real.get("start")) == start, name  # type: ignore[union-attr, arg-type]
+        else:
+            assert real.get("start") is None, name  # type: ignore[union-attr]
+    by_name = {sv.get("name"): i for i, sv in enumerate(svs, start=1)}
+    ders = [i for i, sv in enumerate(svs, start=1) if sv.find("Real").get("derivative")]  # type: ignore[union-attr]
+    assert len(ders) == c["n_states"]
+    for i in ders:  # der(s) points at s, and the states are the contiguous block the C code integrates
+        target = svs[int(svs[i - 1].find("Real").get("derivative")) - 1]  # type: ignore[union-attr, arg-type]
+        assert svs[i - 1].get("name") == f"der({target.get('name')})"
+        assert table[enum[int(target.get("valueReference"))]][1] == "KIND_STATE"  # type: ignore[arg-type]
+    structure = root.find("ModelStructure")
+    unknowns = lambda tag: [int(u.get("index")) for u in structure.find(tag)]  # type: ignore[union-attr, arg-type] # noqa: E731
+    assert unknowns("Outputs") == [i for i, sv in enumerate(svs, start=1) if sv.get("causality") == "output"]
+    assert unknowns("Derivatives") == ders
+
+    # what the binary reports: start values after instantiation, and which variables it lets be set when
+    inst = raw_fmu.instantiate(CS, guid=root.get("guid"))
+    assert inst.value
+    dll = raw_fmu.dll
+    assert dll.fmi2SetupExperiment(inst, 0, 0.0, 0.0, 0, 0.0) == 0 and dll.fmi2EnterInitializationMode(inst) == 0
+    values = raw_fmu.get_real(inst, list(range(len(svs))))
+    for sv, value in zip(svs, values):
+        name, start = sv.get("name"), sv.find("Real").get("start")  # type: ignore[union-attr]
+        if start is not None:
+            assert value == float(start), name
+    for s in ("x", "x_dot", "phi", "phi_dot"):  # calculated from the initial-state parameters
+        assert values[by_name[s] - 1] == values[by_name[f"{s}0"] - 1]
+    n = len(raw_fmu.messages)
+    beyond = (ctypes.c_uint * 1)(len(svs))
+    assert dll.fmi2GetReal(inst, beyond, 1, (ctypes.c_double * 1)()) == 3  # nothing beyond the table
+    assert len(raw_fmu.messages) == n + 1
+    for phase in ("init", "step"):
+        for sv, value in zip(svs, values):
+            settable = sv.get("causality") in (("parameter", "input") if phase == "init" else ("input",))
+            assert (raw_fmu.set_real(inst, [(int(sv.get("valueReference")), value)]) == 0) == settable, (
+                phase, sv.get("name"))  # type: ignore[arg-type]
+        if phase == "init":
+            assert dll.fmi2ExitInitializationMode(inst) == 0
+    dll.fmi2FreeInstance(inst)
