@@ -162,7 +162,10 @@ def test_model_description_matches_the_c_variable_table(raw_fmu: RawFmu, fmu_pat
         assert svs[i - 1].get("name") == f"der({target.get('name')})"
         assert table[enum[int(target.get("valueReference"))]][1] == "KIND_STATE"  # type: ignore[arg-type]
     structure = root.find("ModelStructure")
-    unknowns = lambda tag: [int(u.get("index")) for u in structure.find(tag)]  # type: ignore[union-attr, arg-type] # noqa: E731
+
+    def unknowns(tag: str) -> list[int]:
+        return [int(u.get("index")) for u in structure.find(tag)]  # type: ignore[union-attr, arg-type]
+
     assert unknowns("Outputs") == [i for i, sv in enumerate(svs, start=1) if sv.get("causality") == "output"]
     assert unknowns("Derivatives") == ders
 
