@@ -193,8 +193,11 @@ class _Loop:
         plant.set_inputs(0.0, 0.0)
         in_t.append(0.0); in_u.append(0.0); in_d.append(0.0)
         wall0 = time.perf_counter()
-        if self.log is not None and realtime and not polls:
-            self.log.offset = time.time()  # real-time logs carry wall-clock timestamps (a real bus has its own)
+        if self.log is not None and realtime:
+            origin = time.time()  # real-time logs carry wall-clock timestamps, the run starting at the origin
+            self.log.writer.set_origin(origin)
+            if not polls:
+                self.log.offset = origin  # the channel model stamps simulation time; a real bus stamps its own
         next_bar = 0.0
         while True:
             t_deliver = next_delivery()

@@ -105,5 +105,10 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
     files.append(out_dir / "metrics.json")
     fmt = sc["bus.log_format"]
     if record and fmt != "none":
+        from bus.dbc import write_effective_dbc
+        from hil.wiring import codec_config
+
         files.append(out_dir / f"can.{fmt}")
+        # the DBC with this run's scaling (encoder counts, cart and force resolution): it decodes the log exactly
+        files.append(write_effective_dbc(codec_config(sc), out_dir / "cartpole.dbc"))
     return files

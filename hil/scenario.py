@@ -97,7 +97,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "drop_rate": Key(0.0, float, _unit, "in [0, 1]", "independent frame loss probability"),
         "burst_drop_rate": Key(0.0, float, _unit, "in [0, 1]", "probability that a loss burst starts"),
         "burst_length": Key(5, int, lambda v: v >= 1, ">= 1", "frames lost per burst"),
-        "bit_error_rate": Key(0.0, float, _unit, "in [0, 1]", "frames hit by a wire bit error (retransmitted)"),
+        "bit_error_rate": Key(0.0, float, _unit, "in [0, 1]",
+                              "probability that a bit on the wire is flipped (error frame, retransmission)"),
         "payload_fault_rate": Key(0.0, float, _unit, "in [0, 1]", "frames delivered with a flipped payload bit"),
         "max_counter_delta": Key(1, int, lambda v: 1 <= v <= 14, "in [1, 14]",
                                  "largest alive-counter step a receiver accepts: 1 (default) rejects the frame "

@@ -32,7 +32,7 @@ def _short(fmu_path, *overrides, duration=2.0, out=None, record=False):
 def test_default_run_stabilises_and_writes_every_file(default_run):
     m, out = default_run.metrics, default_run.out_dir
     assert m["stabilized"] and m["final_abs_phi_rad"] < 0.01
-    for name in ("recording.rrd", "can.blf", "trace.csv", "metrics.json", "scenario.toml"):
+    for name in ("recording.rrd", "can.blf", "cartpole.dbc", "trace.csv", "metrics.json", "scenario.toml"):
         assert (out / name).stat().st_size > 0, name
     on_disk = json.loads((out / "metrics.json").read_text())
     for key in ("stabilized", "settling_time_x_s", "settling_time_phi_s", "overshoot_x_m", "undershoot_phi_rad",
@@ -66,6 +66,21 @@ def test_blf_holds_the_frames_the_metrics_count(default_run):
     assert m["frames_sent"] - m["frames_delivered"] <= 2  # in flight at the end; nothing dropped
     assert all(0.0 <= f.timestamp <= 10.0 for f in frames)
     assert 0.15 < m["bus_load"] < 0.25
+
+
+def test_the_run_dbc_decodes_the_log(fmu_path, tmp_path):
+    """With a non-default scaling the DBC written with the run (not the shipped one) decodes its frames."""
+    import cantools
+
+    sc = load_scenario("hard", ["run.progress=false", "run.duration_s=0.5"])
+    r = run_scenario(sc, tmp_path, fmu_path=fmu_path)
+    db = cantools.database.load_file(str(tmp_path / "cartpole.dbc"))
+    with can.BLFReader(str(tmp_path / "can.blf")) as reader:
+        first = next(m for m in reader if m.arbitration_id == 0x100 and m.is_rx and m.dlc == 7)
+    phi = db.decode_message(0x100, first.data)["PhiAngle"]
+    first_seen = r.trace["phi_meas"][np.flatnonzero(r.trace["phi_meas"])[0]]  # 2 ms latency: not at tick 0
+    assert phi == pytest.approx(first_seen, abs=1e-12)  # 1024 counts/rev, as the firmware saw it
+    assert abs(phi - math.pi / 9) <= math.pi / 1024
 
 
 def test_recording_is_a_valid_rrd(default_run):
