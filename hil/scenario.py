@@ -113,6 +113,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                      "controller tick offset after the sensor sample, as a fraction of the controller period"),
         "timeout_s": Key(0.02, float, _pos, "> 0", "no valid encoder frame for this long: SAFE"),
         "rearm_frames": Key(10, int, lambda v: v >= 1, ">= 1", "good frames in a row to leave SAFE"),
+        "cart_velocity": Key("auto", str, _one_of("auto", "hoicd", "difference"), "auto, hoicd or difference",
+                             "x_dot from the cart encoder: auto = the differentiator with an observer, the "
+                             "backward difference without; hoicd; difference"),
         "observer_init": Key("zero", str, _one_of("zero", "measured"), "zero or measured",
                              "observer initial state: zero (as the paper) or the first measurement"),
         "gains": Key("", str, lambda v: v == "" or Path(v).is_file(), "an existing gains.json file (or empty)",

@@ -77,4 +77,5 @@ def make_firmware(sc: Scenario, clock: Callable[[], float]) -> Any:
     return Firmware(gains_for(sc), law=sc["controller.law"], observer=sc["controller.observer"],
                     period_s=sc["controller.period_s"], codec=codec_config(sc), u_max=sc["actuator.u_max"],
                     timeout_s=sc["controller.timeout_s"], rearm_frames=sc["controller.rearm_frames"],
-                    observer_init=sc["controller.observer_init"], clock=clock)
+                    observer_init=sc["controller.observer_init"], cart_velocity=sc["controller.cart_velocity"],
+                    clock=clock)

@@ -230,3 +230,13 @@ def test_stabilised_means_small_final_angle(default_run):
     phi = default_run.trace["phi"]
     assert np.max(np.abs(phi[-1000:])) < 0.01
     assert math.isclose(default_run.metrics["final_abs_phi_rad"], abs(phi[-1]))
+
+
+def test_cart_velocity_estimator_is_selectable(fmu_path):
+    """The firmware's x_dot estimate: a differentiator (lags, smooth) or a backward difference (noisy)."""
+    runs = {cv: _short(fmu_path, f"controller.cart_velocity={cv}", duration=2.0) for cv in ("hoicd", "difference")}
+    err = {cv: r.trace["x_dot_hat"] - r.trace["x_dot"] for cv, r in runs.items()}
+    # a backward difference of 0.1 mm counts at 1 kHz jumps by 0.1 m/s steps; the differentiator smooths them
+    late = slice(1000, None)
+    assert np.std(np.diff(err["difference"][late])) > 5 * np.std(np.diff(err["hoicd"][late]))
+    assert all(not r.metrics["fell"] for r in runs.values())
