@@ -26,6 +26,7 @@ from plant_fmu.reference import PlantParams
 
 FORMAT = 1
 SOLVERS = ("CLARABEL", "SCS")
+S_MIN_EIG = 1e-6  # S >= S_MIN_EIG I: positive definite, without ruling out the small ellipsoids of small u_ts_max
 #: Modules whose code shapes the gains (the design, the T-S model, the linearisation) and the packages that solve
 #: or evaluate it: a change to any of them must not reuse cached gains.
 DESIGN_MODULES = ("controller.design", "controller.fuzzy", "plant_fmu.reference")
@@ -41,9 +42,10 @@ class DesignConfig:
     decay_rate : alpha >= 0; the LMIs then certify V_dot <= -2 alpha V for every rule pair.
     u_ts_max : bound (N) on |F_m x_bar| over the certified ellipsoid; keeps the LMI gains moderate.
     ref11_M, ref11_N : LQR weights of each rule of the ref [11] controller (the paper's M and N by default).
-    lmi_margin : every LMI block is required to be <= -lmi_margin I (and S >= lmi_margin I). 1e-2 costs 0.4 %
-        of det S against 1e-6 and leaves the Lyapunov check of the blended loop a margin of about -5.6e-3
-        instead of -5.6e-7 (controller/DESIGN.md).
+    lmi_margin : every LMI block is required to be <= -lmi_margin tr(S) I, a margin relative to the size of S
+        (the blocks are linear in S, H: an absolute margin would rule out the small ellipsoids of a small
+        u_ts_max). 1e-3 costs 0.4 % of det S (default region) and leaves the Lyapunov check of the blended loop
+        about -7e-3 instead of -7e-7 at 1e-7 (controller/DESIGN.md).
     """
 
     params: PlantParams = field(default_factory=PlantParams)
@@ -56,7 +58,7 @@ class DesignConfig:
     ref11_M: tuple[float, float, float, float] = (50.0, 1.0, 50.0, 1.0)
     ref11_N: float = 1.0
     solver: str = "CLARABEL"
-    lmi_margin: float = 1e-2
+    lmi_margin: float = 1e-3
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float) -> None:
@@ -138,9 +140,9 @@ def solve_pdc_lmis(cfg: DesignConfig, z_min: list[float], z_max: list[float]) ->
     h = [cp.Variable((1, 2)) for _ in range(fuzzy.N_RULES)]
     eps = cfg.lmi_margin
     eye = np.eye(2)
-    cons = [s >> eps * eye, s[0, 0] <= cfg.phi_max ** 2, s[1, 1] <= cfg.phi_dot_max ** 2]
+    cons = [s >> S_MIN_EIG * eye, s[0, 0] <= cfg.phi_max ** 2, s[1, 1] <= cfg.phi_dot_max ** 2]
     for _, g in _blocks(a_list, b_list, s, h, cfg.decay_rate):
-        cons.append((g + g.T) / 2 << -eps * eye)
+        cons.append((g + g.T) / 2 << -eps * cp.trace(s) * eye)  # relative: the blocks scale with S
     for hm in h:
         cons.append(cp.bmat([[s, hm.T], [hm, np.array([[cfg.u_ts_max ** 2]])]]) >> 0)
     prob = cp.Problem(cp.Maximize(cp.log_det(s)), cons)

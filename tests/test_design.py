@@ -174,7 +174,7 @@ def test_lyapunov_decreases_on_the_blended_closed_loop_with_margin(doc):
     p, z_min, z_max, _ = _rule_matrices(doc)
     s, f = np.array(doc["ts"]["S"]), np.array(doc["ts"]["F"])
     worst = check_lyapunov(p, z_min, z_max, s, f, 0.0, n_points=20000)
-    # lmi_margin = 1e-2 leaves about -5.6e-3 (1e-6 left -5.6e-7): a margin, not rounding
+    # lmi_margin = 1e-3 (relative to tr S) leaves about -7e-3 (1e-7 leaves -7e-7): a margin, not rounding
     assert worst < -1e-3
     rng = np.random.default_rng(1)
     span = np.subtract(z_max, z_min)
