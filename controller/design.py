@@ -38,7 +38,8 @@ class DesignConfig:
     """Inputs of the design; validated on construction.
 
     phi_max, phi_dot_max : the T-S operating region |phi| <= phi_max, |phi_dot| <= phi_dot_max. The defaults
-        (pi/4 rad, 4 rad/s) cover the paper's runs from pi/9 (peak |phi_dot| about 1.44 rad/s) with margin.
+        (pi/4 rad, 12 rad/s) cover the paper's runs from pi/9 with margin, including the observer runs started
+        at zero (true |phi| <= 0.39 rad, |phi_dot| <= 9.05 rad/s); controller/DESIGN.md.
     decay_rate : alpha >= 0; the LMIs then certify V_dot <= -2 alpha V for every rule pair.
     u_ts_max : bound (N) on |F_m x_bar| over the certified ellipsoid; keeps the LMI gains moderate.
     ref11_M, ref11_N : LQR weights of each rule of the ref [11] controller (the paper's M and N by default).
@@ -52,7 +53,7 @@ class DesignConfig:
     lqr_M: tuple[float, float, float, float] = (50.0, 1.0, 50.0, 1.0)
     lqr_N: float = 1.0
     phi_max: float = math.pi / 4
-    phi_dot_max: float = 4.0
+    phi_dot_max: float = 12.0
     decay_rate: float = 0.0
     u_ts_max: float = 20.0
     ref11_M: tuple[float, float, float, float] = (50.0, 1.0, 50.0, 1.0)

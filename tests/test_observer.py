@@ -86,7 +86,19 @@ def errors():
         r = simulate_closed_loop("integrated", observer, gains=gains, duration=10.0)
         e = r["phi_dot_hat"] - r["phi_dot"]
         out[observer] = (float(np.sqrt(np.mean(e ** 2))), float(np.abs(e).max()))
+        out[observer, "peaks"] = (float(np.abs(r["phi"]).max()), float(np.abs(r["phi_dot"]).max()))
+    out["region"] = gains["design_inputs"]["phi_max"], gains["design_inputs"]["phi_dot_max"]
     return out
+
+
+@pytest.mark.parametrize("observer", ["hoicd", "eso"])
+def test_default_region_covers_the_observer_runs_with_margin(errors, observer):
+    # observers started at zero kick the true phi_dot to about 9 rad/s: the default T-S region must contain
+    # the whole run, 25 % to spare on both axes
+    phi_max, phi_dot_max = errors["region"]
+    peak_phi, peak_phi_dot = errors[observer, "peaks"]
+    assert peak_phi_dot > 5.0  # the kick is there (the exact-state run stays below 1.5 rad/s)
+    assert 1.25 * peak_phi <= phi_max and 1.25 * peak_phi_dot <= phi_dot_max
 
 
 def test_observer_errors_against_table_3(errors):
