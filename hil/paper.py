@@ -62,6 +62,12 @@ def _paper_measured_init(case: runs.Case, duration_s: float) -> tuple[str, dict]
         runs.run_case("paper", case, duration_s, observer_init="measured"))
 
 
+def _realistic_unlimited(case: runs.Case, duration_s: float) -> tuple[str, dict]:
+    """An observer case on the realistic rig with the ideal rig's observer force range instead of its limit."""
+    return f"unlimited_{case.name}", case_metrics(
+        runs.run_case("realistic_rig", case, duration_s, **runs.IDEAL_OBSERVER_FORCE))
+
+
 def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
     """(kind, function, args) of every run, heaviest first so that two workers finish together."""
     d = settings["duration_s"]
@@ -82,6 +88,7 @@ def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
     lqr = runs.EXPERIMENTS["controllers"][0]
     tasks.append(("extra", _paper_g98, (lqr, d)))
     tasks += [("extra", _paper_measured_init, (case, d)) for case in runs.EXPERIMENTS["observers"]]
+    tasks += [("extra", _realistic_unlimited, (case, d)) for case in runs.EXPERIMENTS["observers"]]
     return tasks
 
 
@@ -167,7 +174,8 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     progress : show a progress bar on stderr.
     """
     from controller.design import cached_design
-    from hil import paper_explain
+    from hil import paper_explain, paper_gaps
+    from hil.scenario import load_scenario
     from hil.paper_claims import evaluate
     from hil.paper_disturbance import disturbance_effect, seed_spread
     from hil.paper_figures import paper_figures
@@ -215,6 +223,15 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     results["disturbance"] = disturbance_effect(metrics, runs.NOISE_POWER, runs.NOISE_SAMPLE_S)
     results["extras"] = paper_explain.explain(metrics, extra_metrics, cached_design())
     results["realistic_text"] = paper_explain.realistic_changes(results)
+    windows = paper_gaps.rms_windows(traces["paper"]["observers"])
+    u_max = load_scenario(None)["actuator.u_max"]
+    results["gaps"] = {"rms_windows": windows, "text": [
+        *paper_gaps.rms_window_lines(windows), "",
+        *paper_gaps.observer_pair_lines(metrics["paper"], extra_metrics, metrics["realistic_rig"], u_max,
+                                        runs.IDEAL_OBSERVER_FORCE["actuator.u_max"]), "",
+        paper_gaps.similar_margin_text(metrics, results["seeds"]), "",
+        paper_gaps.response_noise_text(traces["realistic_rig"]["observers"], results["seeds"])]}
+    results["extras"]["unlimited_force_realistic"] = {o: extra_metrics.get(f"unlimited_{o}") for o in ("hoicd", "eso")}
     for exp in runs.EXPERIMENTS:
         write_recording(out_dir / f"{exp}.rrd", exp, {c: traces[c][exp] for c in runs.CONDITIONS})
     paper_figures(traces, out_dir, settings["duration_s"])

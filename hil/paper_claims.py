@@ -39,8 +39,8 @@ def _get(m: Metrics, exp: str, case: str, key: str) -> float | None:
     return None if value is None else float(value)  # type: ignore[arg-type]
 
 
-def _fmt(v: float | None) -> str:
-    return "n/a" if v is None else f"{v:.4g}"
+def _fmt(v: object) -> str:
+    return "n/a" if v is None else f"{float(v):.4g}"  # type: ignore[arg-type]
 
 
 def _word(ok: bool | None) -> str:
@@ -90,14 +90,28 @@ def _eso_faster(m: Metrics) -> tuple[str, str]:
                  "response time eso vs hoicd")
 
 
-def _eso_larger_excursions(m: Metrics) -> tuple[str, str]:
+def compare_excursions(h: Mapping[str, object], e: Mapping[str, object], label: str) -> tuple[str, str]:
+    """Whether the ESO run (``e``) has the larger |cart overshoot| and |angle undershoot| than the hoicd run."""
     parts = []
-    for exp in ("observers", "observers_disturbed"):
-        for key in ("overshoot_x_m", "undershoot_phi_rad"):
-            h, e = _get(m, exp, "hoicd", key), _get(m, exp, "eso", key)
-            parts.append(_less(None if h is None else abs(h), None if e is None else abs(e),
-                               f"|{key}| {exp} hoicd vs eso"))
+    for key in ("overshoot_x_m", "undershoot_phi_rad"):
+        a, b = h.get(key), e.get(key)
+        parts.append(_less(None if a is None else abs(float(a)), None if b is None else abs(float(b)),  # type: ignore[arg-type]
+                           f"|{key}| {label} hoicd vs eso"))
     return _all(parts)
+
+
+def compare_settling(h: Mapping[str, object], e: Mapping[str, object], label: str) -> tuple[str, str]:
+    """Whether the two observer runs settle x and phi within ``SIMILAR`` of each other."""
+    parts: list[tuple[str, str]] = []
+    for signal in ("x", "phi"):
+        a, b = h.get(f"settling_time_{signal}_s"), e.get(f"settling_time_{signal}_s")
+        ok = None if a is None or b is None else abs(float(a) - float(b)) < SIMILAR * max(float(a), float(b))  # type: ignore[arg-type]
+        parts.append((_word(ok), f"{signal} {label}: hoicd {_fmt(a)} s, eso {_fmt(b)} s"))  # type: ignore[arg-type]
+    return _all(parts)
+
+
+def _eso_larger_excursions(m: Metrics) -> tuple[str, str]:
+    return _all([compare_excursions(m[exp]["hoicd"], m[exp]["eso"], exp) for exp in ("observers", "observers_disturbed")])
 
 
 def _disturbance_increases_errors(m: Metrics) -> tuple[str, str]:
@@ -123,14 +137,7 @@ def _settle_near_published(m: Metrics) -> tuple[str, str]:
 
 
 def _observers_similar_settling(m: Metrics) -> tuple[str, str]:
-    parts: list[tuple[str, str]] = []
-    for exp in ("observers", "observers_disturbed"):
-        for signal in ("x", "phi"):
-            h = _get(m, exp, "hoicd", f"settling_time_{signal}_s")
-            e = _get(m, exp, "eso", f"settling_time_{signal}_s")
-            ok = None if h is None or e is None else abs(h - e) < SIMILAR * max(h, e)
-            parts.append((_word(ok), f"{signal} {exp}: hoicd {_fmt(h)} s, eso {_fmt(e)} s"))
-    return _all(parts)
+    return _all([compare_settling(m[exp]["hoicd"], m[exp]["eso"], exp) for exp in ("observers", "observers_disturbed")])
 
 
 def _integrated_stable(m: Metrics) -> tuple[str, str]:

@@ -215,3 +215,36 @@ def test_observer_start_text_is_computed_from_the_reductions():
              "measured_init_eso": {"rms_error": 1.0, "max_error": 20.0}}
     text = "\n".join(_observer_init_text(ref, small))
     assert "peak error by 20% (hoicd) and 60% (eso)" in text and "not mainly a start-up transient" in text
+
+
+def test_rms_over_windows_matches_the_closed_form_of_an_exponential_error():
+    from hil.paper_gaps import rms_window_lines, rms_windows
+
+    t = np.arange(0.0, 10.0 + 1e-9, 1e-4)
+    tau = 0.3
+    traces = {o: {"t": t, "phi_dot": 0 * t, "phi_dot_hat": a * np.exp(-t / tau)} for o, a in (("hoicd", 2.0), ("eso", 3.0))}
+    w = rms_windows(traces)
+    for T, v in zip(w["windows_s"], w["rms"]["hoicd"]):
+        exact = 2.0 * math.sqrt(tau * (1 - math.exp(-2 * T / tau)) / (2 * T))
+        assert v == pytest.approx(exact, rel=2e-3), T  # the sum on a 0.1 ms grid against the integral
+    assert w["ratio_min"] == pytest.approx(1.5) and w["ratio_max"] == pytest.approx(1.5)
+    # hoicd reaches the paper's 2.1564 nowhere after 0.2 s (its RMS is below 2 * sqrt(tau / 0.4) = 1.73)
+    assert w["windows_matching_paper_s"]["hoicd"] == []
+    assert "No single window reproduces both rows" in "\n".join(rms_window_lines(w))
+
+
+def test_observer_pairs_say_which_cause_changes_the_excursion_verdict():
+    from hil.paper_gaps import observer_pair_lines
+
+    def m(over, under, force, ts=5.0):
+        return {"overshoot_x_m": over, "undershoot_phi_rad": under, "peak_abs_u_n": force,
+                "settling_time_x_s": ts, "settling_time_phi_s": ts}
+    ref = {"observers": {"hoicd": m(0.75, -0.35, 280), "eso": m(0.65, -0.2, 1190)}}
+    m3 = {"observers": {"hoicd": m(0.58, -0.1, 100), "eso": m(0.92, -0.15, 100)}}
+    extra = {"measured_init_hoicd": m(0.82, -0.10, 35), "measured_init_eso": m(0.85, -0.12, 32),
+             "unlimited_hoicd": m(0.69, -0.28, 250), "unlimited_eso": m(0.66, -0.19, 1160)}
+    text = "\n".join(observer_pair_lines(ref, extra, m3, 100.0, 1300.0))
+    assert "changes from not confirmed to confirmed when the observers start at the measurement" in text
+    assert "changes from confirmed to not confirmed when the force limit is raised from 100 to 1300 N" in text
+    extra["unlimited_eso"] = m(0.95, -0.3, 1160)  # the limit no longer the cause
+    assert "force limit is raised" not in "\n".join(observer_pair_lines(ref, extra, m3, 100.0, 1300.0))
