@@ -117,7 +117,8 @@ def explain(metrics: Mapping[str, Any], extra: Mapping[str, Any], gains: Mapping
         "",
         "**Minimum errors.** The minimum of |error| over a run is the value at the sample nearest to a zero "
         "crossing of the error: it depends on the sample grid, not on the observer (the paper's 1.8e-9 and "
-        "4.1e-7 are as arbitrary as ours), so these rows are reported but excluded from every comparison.",
+        "4.1e-7 are as arbitrary as ours), so these rows are reported without a relative difference (n/a in Table 3) "
+        "and excluded from every comparison.",
     ]
     return {"text": text, "lqr_K": list(k), "lqr_K_max_deviation_from_published": k_dev,
             "g_9_8_lqr": g98, "observer_init_measured": {o: extra.get(f"measured_init_{o}") for o in ("hoicd", "eso")}}

@@ -218,7 +218,8 @@ def render_report(results: Mapping[str, Any]) -> str:
         "RMS, maximum and minimum of |phi_dot_hat - phi_dot| (rad/s) over the run (minimum over t > 0: at t = 0 "
         "both are zero). The response time is ours: the first time after the error's peak from which the error stays "
         f"within {100 * s['response_band']:g}% of the peak |phi_dot| for {s['response_dwell_s']:g} s; the "
-        "paper gives 0.4 s and 0.08 s in its text. Condition 1 with the exact x_dot; differences as in Table 2.",
+        "paper gives 0.4 s and 0.08 s in its text. Condition 1 with the exact x_dot; differences as in Table 2, "
+        "except for the minimum errors (n/a: a property of the sample grid, see \"Minimum errors\" below).",
         "",
         *_table3_lines(results["tables"]["table3"]),
         "",

@@ -37,6 +37,9 @@ TABLE3_ROWS: dict[str, tuple[str, str]] = {
     "Response time (high-order) (s)": ("hoicd", "response_s"),
     "Response time (extended) (s)": ("eso", "response_s"),
 }
+# Not compared with the paper (rel_diff None): the minimum error is the value at the sample nearest to a zero
+# crossing of the error, a property of the sample grid (report: "Minimum errors").
+UNCOMPARED_STATS = ("min_error",)
 TABLE3_COLUMNS = {"Without disturbance": "observers", "With disturbance": "observers_disturbed"}
 PAPER_TABLE3: dict[str, dict[str, float | None]] = {
     "The root mean square error (high-order)": {"Without disturbance": 2.1564, "With disturbance": 2.163},
@@ -124,8 +127,8 @@ def rel_diff(ours: float | None, paper: float | None) -> float | None:
     return (ours - paper) / abs(paper)
 
 
-def _cell(ours: float | None, paper: float | None) -> dict[str, float | None]:
-    return {"paper": paper, "ours": ours, "rel_diff": rel_diff(ours, paper)}
+def _cell(ours: float | None, paper: float | None, compared: bool = True) -> dict[str, float | None]:
+    return {"paper": paper, "ours": ours, "rel_diff": rel_diff(ours, paper) if compared else None}
 
 
 def table2(metrics: Mapping[str, Mapping[str, object]]) -> dict[str, dict[str, dict[str, dict]]]:
@@ -142,7 +145,9 @@ def table2(metrics: Mapping[str, Mapping[str, object]]) -> dict[str, dict[str, d
 
 
 def table3(metrics: Mapping[str, Mapping[str, Mapping[str, object]]]) -> dict[str, dict[str, dict]]:
-    """Table 3 for one condition from ``metrics[experiment][observer]`` (experiments observers, observers_disturbed)."""
-    return {row: {col: _cell(metrics[exp][obs].get(stat), PAPER_TABLE3[row][col])
+    """Table 3 for one condition from ``metrics[experiment][observer]`` (experiments observers, observers_disturbed).
+
+    The rows of ``UNCOMPARED_STATS`` carry our value and the paper's but no relative difference."""
+    return {row: {col: _cell(metrics[exp][obs].get(stat), PAPER_TABLE3[row][col], stat not in UNCOMPARED_STATS)
                   for col, exp in TABLE3_COLUMNS.items()}
             for row, (obs, stat) in TABLE3_ROWS.items()}

@@ -153,6 +153,9 @@ def test_tables_carry_every_cell_and_the_relative_difference():
     cell = t3["The root mean square error (extended)"]["With disturbance"]
     assert cell["ours"] == 7.0 and cell["rel_diff"] == pytest.approx((7.0 - 7.0462) / 7.0462)
     assert t3["Response time (high-order) (s)"]["With disturbance"]["rel_diff"] is None  # no published value
+    for row in ("The minimum error (high-order)", "The minimum error (extended)"):  # not compared: the grid's
+        for col in TABLE3_COLUMNS:
+            assert t3[row][col]["ours"] == 1e-9 and t3[row][col]["paper"] > 0 and t3[row][col]["rel_diff"] is None
 
 
 def test_response_time_of_an_exponential_error_matches_the_closed_form():
