@@ -142,8 +142,9 @@ def solve_pdc_lmis(cfg: DesignConfig, z_min: list[float], z_max: list[float]) ->
     eps = cfg.lmi_margin
     eye = np.eye(2)
     cons = [s >> S_MIN_EIG * eye, s[0, 0] <= cfg.phi_max ** 2, s[1, 1] <= cfg.phi_dot_max ** 2]
+    margin = -eps * (s[0, 0] + s[1, 1])  # relative to tr(S): the blocks scale with S
     for _, g in _blocks(a_list, b_list, s, h, cfg.decay_rate):
-        cons.append((g + g.T) / 2 << -eps * cp.trace(s) * eye)  # relative: the blocks scale with S
+        cons.append((g + g.T) / 2 << margin * eye)
     for hm in h:
         cons.append(cp.bmat([[s, hm.T], [hm, np.array([[cfg.u_ts_max ** 2]])]]) >> 0)
     prob = cp.Problem(cp.Maximize(cp.log_det(s)), cons)
