@@ -29,16 +29,13 @@ FULL = {"duration_s": 10.0,
 QUICK = {"duration_s": 7.0,
          "bus.latency_s": tuple([50e-6] + [round(k * 20e-3, 6) for k in range(1, 6)]),
          "sensor.encoder_cpr": (4096, 256, 16, 4)}
-# Conditions 1 and 2 must agree this closely, each rig run against condition 1 of the same structure: exact
-# states against backward differences at 10 kHz of a 2^20-count encoder (Table 2 runs), and with an observer
-# condition 1 with x_dot from a HOICD on x, as the firmware (LIKE_FIRMWARE). The rig's effective loop delay
-# is about 1e-4 s (sample, 50 us controller phase, force held one tick). Against closed-loop time constants
-# of 0.3 s and more that gives trajectory differences of about 1e-4 rad and 4e-4 m (Table 2 runs); the
-# observers' time constants (3-10 ms) are closer to it, and their runs differ by about 7e-4 rad and 1.2e-3 m,
-# which halve at 20 kHz (measured: a first-order sampling error), plus up to 1.6e-3 m of cart drift over 10 s
-# from the 0.04 N force step those runs need for their 1200 N start-up (1e-4 m at 0.01 N). Hence 2e-3 on
-# both, and 2% on every figure of merit (settling times, threshold crossings, are the most sensitive).
-AGREEMENT_TOL = {"phi_rad": 2e-3, "x_m": 2e-3, "cell_rel": 0.02}
+# Conditions 1 and 2 must agree this closely, each ideal-rig run against the tabulated condition 1 run. The
+# trajectories within 1% of the run's largest |phi| and |x| (measured: up to about 0.6%, in the differentiator's
+# run, whose 280 N start-up is the fastest transient; it halves at 20 kHz, FINE_PERIOD_S, so it is the rig's
+# first-order sampling error, about one 0.1 ms tick of delay, not a rig error); every figure of Tables 2 and 3
+# within 2% (measured: up to about 1%; a settling time, a threshold crossing, is the most sensitive).
+AGREEMENT_TOL = {"phi_rel": 0.01, "x_rel": 0.01, "cell_rel": 0.02}
+FINE_PERIOD_S = 5e-5  # the convergence check: the disturbance-free observer runs again at 20 kHz
 
 
 def _sweep_name(law: str, observer: str) -> str:
@@ -73,8 +70,7 @@ def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
     d = settings["duration_s"]
     tasks: list[tuple[str, Callable, tuple]] = []
     disturbed = runs.EXPERIMENTS["observers_disturbed"]  # the reference's slowest runs (about 5 s each)
-    tasks += [("case", runs.run_and_measure, (cond, case, d)) for cond in ("paper", runs.LIKE_FIRMWARE)
-              for case in disturbed]
+    tasks += [("case", runs.run_and_measure, ("paper", case, d)) for case in disturbed]
     for cond in ("ideal_rig", "paper", "realistic_rig"):
         for exp, cases in runs.EXPERIMENTS.items():
             if not (cond == "paper" and exp == "observers_disturbed"):
@@ -89,6 +85,7 @@ def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
     tasks.append(("extra", _paper_g98, (lqr, d)))
     tasks += [("extra", _paper_measured_init, (case, d)) for case in runs.EXPERIMENTS["observers"]]
     tasks += [("extra", _realistic_unlimited, (case, d)) for case in runs.EXPERIMENTS["observers"]]
+    tasks += [("fine", _ideal_fine, (case, d)) for case in runs.EXPERIMENTS["observers"]]
     return tasks
 
 
@@ -113,47 +110,79 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], workers: int, progress: b
         bar.close()
 
 
-def _max_abs_diff(ref: dict, rig: dict, key: str) -> float:
-    return float(np.max(np.abs(np.interp(ref["t"], rig["t"], rig[key]) - ref[key])))
+def _max_abs_diff(ref: dict, rig: dict, key: str, t_range: tuple[float, float] = (-math.inf, math.inf)) -> float:
+    keep = (ref["t"] >= t_range[0]) & (ref["t"] <= t_range[1])
+    return float(np.max(np.abs(np.interp(ref["t"][keep], rig["t"], rig[key]) - ref[key][keep])))
 
 
-def _agreement(metrics: dict, traces: dict, like: dict, duration_s: float) -> dict[str, Any]:
-    """Condition 2 against condition 1 of the same structure: trajectories on the reference grid, the figures
-    of merit, and whether the force limit of the ideal rig is within reach of the force condition 1 asks for.
+TRANSIENT_S = 2.0  # the convergence check splits the run: the start-up transient, and the rest
 
-    ``like`` holds the ``LIKE_FIRMWARE`` runs (``like["metrics"|"traces"][experiment][case]``), the reference of
-    the observer runs; the Table 2 runs are compared with condition 1 itself.
-    """
-    agr: dict[str, Any] = {"runs": {}, "tolerances": AGREEMENT_TOL}
+
+def _figure_gaps(m_ref: dict, m: dict) -> dict[str, float]:
+    """Relative difference of every compared figure of merit (``_COMPARED``) defined in both runs."""
+    rel = {}
+    for key in _COMPARED:
+        a, b = m_ref.get(key), m.get(key)
+        if isinstance(a, float) and isinstance(b, float) and a != 0:
+            rel[key] = abs(b - a) / abs(a)
+    return rel
+
+
+def _ideal_fine(case: runs.Case, duration_s: float) -> tuple[str, dict]:
+    """An ideal-rig run with sensor and firmware at ``FINE_PERIOD_S``: its trace, for the convergence check."""
+    fine = {"sensor.period_s": FINE_PERIOD_S, "controller.period_s": FINE_PERIOD_S}
+    return f"{case.experiment}/{case.name}", runs.run_case("ideal_rig", case, duration_s, **fine)
+
+
+def _agreement(metrics: dict, traces: dict, duration_s: float, fine: dict) -> dict[str, Any]:
+    """Condition 2 against condition 1, run by run: trajectories on the reference grid, the figures of merit,
+    and whether the ideal rig's force limit is out of reach of the force condition 1 asks for; ``fine`` holds
+    the traces of some runs at ``FINE_PERIOD_S``, whose differences show how the rig's converge with the tick."""
+    from controller.design import cached_design
+
+    agr: dict[str, Any] = {"runs": {}, "tolerances": AGREEMENT_TOL, "fine_period_s": FINE_PERIOD_S,
+                           "transient_s": TRANSIENT_S, "lqr_k_x": float(cached_design()["lqr"]["K"][0])}
     cases_by_name = {(c.experiment, c.name): c for cs in runs.EXPERIMENTS.values() for c in cs}
     for exp, cases in traces["paper"].items():
-        for case, exact in cases.items():
-            rig, m_rig = traces["ideal_rig"][exp][case], metrics["ideal_rig"][exp][case]
-            same = exp != "controllers"
-            ref = like["traces"][exp][case] if same else exact
-            m_ref = like["metrics"][exp][case] if same else metrics["paper"][exp][case]
-            rel = {}
-            for key in _COMPARED:
-                a, b = m_ref.get(key), m_rig.get(key)
-                if isinstance(a, float) and isinstance(b, float) and a != 0:
-                    rel[key] = abs(b - a) / abs(a)
+        for case, ref in cases.items():
+            rig, m_rig, m_ref = traces["ideal_rig"][exp][case], metrics["ideal_rig"][exp][case], metrics["paper"][exp][case]
+            rel = _figure_gaps(m_ref, m_rig)
             worst = max(rel, key=rel.get) if rel else None
-            run = {"reference": "paper, HOICD x_dot" if same else "paper",
-                   "max_abs_phi_rad": _max_abs_diff(ref, rig, "phi"), "max_abs_x_m": _max_abs_diff(ref, rig, "x"),
+            run = {"max_abs_phi_rad": _max_abs_diff(ref, rig, "phi"), "max_abs_x_m": _max_abs_diff(ref, rig, "x"),
+                   "tol_phi_rad": AGREEMENT_TOL["phi_rel"] * float(np.max(np.abs(ref["phi"]))),
+                   "tol_x_m": AGREEMENT_TOL["x_rel"] * float(np.max(np.abs(ref["x"]))),
                    "max_rel_cell": rel.get(worst) if worst else None, "worst_cell": worst,
                    "peak_abs_u_n_reference": m_ref["peak_abs_u_n"], "peak_abs_u_n_rig": m_rig["peak_abs_u_n"],
                    "u_max_rig_n": runs.scenario_overrides("ideal_rig", cases_by_name[exp, case],
                                                            duration_s)["actuator.u_max"]}
-            if same:  # what the rig run differs from the paper's model, x_dot estimation included
-                run["exact_x_dot"] = {"max_abs_phi_rad": _max_abs_diff(exact, rig, "phi"),
-                                      "max_abs_x_m": _max_abs_diff(exact, rig, "x")}
-            run["within"] = bool(run["max_abs_phi_rad"] <= AGREEMENT_TOL["phi_rad"]
-                                 and run["max_abs_x_m"] <= AGREEMENT_TOL["x_m"]
+            if f"{exp}/{case}" in fine:
+                run["convergence"] = {
+                    label: {part: {k: _max_abs_diff(ref, tr, k, span) for k in ("phi", "x")}
+                            for part, span in (("transient", (0.0, TRANSIENT_S)), ("rest", (TRANSIENT_S, math.inf)))}
+                    for label, tr in (("coarse", rig), ("fine", fine[f"{exp}/{case}"]))}
+                run["force_lsb_n"] = runs.scenario_overrides("ideal_rig", cases_by_name[exp, case],
+                                                             duration_s)["actuator.force_lsb_n"]
+            run["within"] = bool(run["max_abs_phi_rad"] <= run["tol_phi_rad"]
+                                 and run["max_abs_x_m"] <= run["tol_x_m"]
                                  and (worst is None or rel[worst] <= AGREEMENT_TOL["cell_rel"])
                                  and run["peak_abs_u_n_reference"] < run["u_max_rig_n"])
             agr["runs"][f"{exp}/{case}"] = run
     agr["agree"] = all(r["within"] for r in agr["runs"].values())
     return agr
+
+
+def _x_dot_cost(metrics: dict, traces: dict, like: dict) -> dict[str, Any]:
+    """Condition 1 with x_dot from a differentiator on x (as the realistic firmware) against the exact x_dot."""
+    out: dict[str, Any] = {}
+    for exp, cases in like["traces"].items():
+        for case, est in cases.items():
+            exact, m_exact, m_est = traces["paper"][exp][case], metrics["paper"][exp][case], like["metrics"][exp][case]
+            out[f"{exp}/{case}"] = {"max_abs_phi_rad": _max_abs_diff(exact, est, "phi"),
+                                    "max_abs_x_m": _max_abs_diff(exact, est, "x"),
+                                    "figures": {k: {"exact": m_exact.get(k), "hoicd_x_dot": m_est.get(k)}
+                                                for k in _COMPARED},
+                                    "relative": _figure_gaps(m_exact, m_est)}
+    return out
 
 
 # The figures of Tables 2 and 3 (and the 5% settling times). Not compared: the minimum error and the final
@@ -195,6 +224,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     traces: dict[str, Any] = {c: {e: {} for e in runs.EXPERIMENTS} for c in runs.CONDITIONS}
     sweeps: dict[str, dict[str, Any]] = {_sweep_name(law, obs): {} for law, obs in SWEPT}
     extra_metrics: dict[str, Any] = {}
+    fine: dict[str, Any] = {}
     by_seed: dict[str, dict[int, Any]] = {c.name: {} for c in runs.EXPERIMENTS["observers_disturbed"]}
     like: dict[str, Any] = {"metrics": {e: {} for e in runs.EXPERIMENTS}, "traces": {e: {} for e in runs.EXPERIMENTS}}
     for kind, res in _execute(_tasks(settings), workers, progress):
@@ -203,6 +233,8 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
             m_to, tr_to = (like["metrics"], like["traces"]) if cond == runs.LIKE_FIRMWARE else (metrics[cond], traces[cond])
             m_to[case.experiment][case.name] = m
             tr_to[case.experiment][case.name] = tr
+        elif kind == "fine":
+            fine[res[0]] = res[1]
         elif kind == "seed":
             by_seed[res[0]][res[1]] = res[2]
         elif kind == "sweep":
@@ -216,8 +248,8 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
               "table3": {c: table3(metrics[c]) for c in runs.CONDITIONS}}
     results: dict[str, Any] = {
         "metrics": metrics, "tables": tables, "claims": evaluate(metrics), "sweeps": sweeps,
-        "agreement": _agreement(metrics, traces, like, settings["duration_s"]),
-        "like_firmware_metrics": {e: m for e, m in like["metrics"].items() if m},
+        "agreement": _agreement(metrics, traces, settings["duration_s"], fine),
+        "x_dot_cost": _x_dot_cost(metrics, traces, like),
     }
     results["seeds"] = seed_spread(by_seed)
     results["disturbance"] = disturbance_effect(metrics, runs.NOISE_POWER, runs.NOISE_SAMPLE_S)

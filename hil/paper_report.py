@@ -22,7 +22,7 @@ def paper_json(results: Mapping[str, Any]) -> dict[str, Any]:
                    "conditions": results["tables"]["table3"]},
         "claims": results["claims"],
         "agreement_paper_vs_ideal_rig": results["agreement"],
-        "metrics_paper_hoicd_x_dot": results["like_firmware_metrics"],
+        "x_dot_cost_paper": results["x_dot_cost"],
         "stability_limits": results["sweeps"],
         "seed_spread": results["seeds"],
         "disturbance_effect": {k: v for k, v in results["disturbance"].items() if k != "text"},
@@ -116,32 +116,86 @@ def _sweep_lines(sweeps: Mapping[str, Any]) -> list[str]:
 
 
 def _agreement_lines(agr: Mapping[str, Any]) -> list[str]:
-    lines = ["| run | condition 1 variant | max abs diff phi (rad) | max abs diff x (m) | largest relative "
-             "difference of a figure | peak force asked, condition 1 / ideal rig / its limit (N) | within | "
-             "for comparison: vs exact x_dot, phi (rad) / x (m) |", "|---" * 8 + "|"]
+    lines = ["| run | max abs diff phi (rad) | max abs diff x (m) | largest relative difference of a figure | "
+             "peak force asked, condition 1 / ideal rig / its limit (N) | within |", "|---" * 6 + "|"]
     for name, a in agr["runs"].items():
-        ex = a.get("exact_x_dot")
-        vs_exact = f"{ex['max_abs_phi_rad']:.2e} / {ex['max_abs_x_m']:.2e}" if ex else "(same run)"
         rel = "n/a" if a["max_rel_cell"] is None else f"{100 * a['max_rel_cell']:.2g}% ({a['worst_cell']})"
-        lines.append(f"| {name} | {a['reference']} | {a['max_abs_phi_rad']:.2e} | {a['max_abs_x_m']:.2e} | {rel} | "
+        lines.append(f"| {name} | {a['max_abs_phi_rad']:.2e} | {a['max_abs_x_m']:.2e} | {rel} | "
                      f"{a['peak_abs_u_n_reference']:.0f} / {a['peak_abs_u_n_rig']:.0f} / {a['u_max_rig_n']:.0f} | "
-                     f"{a['within']} | {vs_exact} |")
+                     f"{a['within']} |")
     tol = agr["tolerances"]
-    lines += ["", "Each rig run is compared with condition 1 of the same structure. Table 2 runs: condition 1 "
-              "itself (exact states against backward differences at 10 kHz). Observer runs: the firmware also "
-              "estimates x_dot, with a second HOICD on the cart encoder started like the first, so they are "
-              "compared with condition 1 run with that differentiator in the loop (`cart_velocity=\"hoicd\"` of "
-              "`controller.simulate`); the last column shows how far they are from the paper's exact-x_dot "
-              "model, which is the cost of estimating x_dot, not an error of the rig. The tables and claims "
-              "use the exact-x_dot condition 1.",
+    runs_ = list(agr["runs"].items())
+    share = {k: max(runs_, key=lambda r: r[1][f"max_abs_{k}"] / r[1][f"tol_{k}"]) for k in ("phi_rad", "x_m")}
+    cells = [r["max_rel_cell"] for _, r in runs_ if r["max_rel_cell"] is not None]
+    lines += ["", "Every ideal-rig run is compared with the condition 1 run of the tables: the rig estimates x_dot "
+              "by the backward difference of its 10 um cart encoder at 10 kHz (`controller.cart_velocity` = "
+              "difference) and phi_dot, in Table 2 runs, by that of its angle encoder.",
               "",
-              f"Tolerances, the same for every run: {tol['phi_rad']:g} rad and {tol['x_m']:g} m along the "
-              f"trajectory and {100 * tol['cell_rel']:g}% on every figure of Tables 2 and 3 (minimum errors "
-              "excluded, see below), and condition 1's peak force below the ideal rig's force limit (so that "
-              "the limit never acts). The rig's effective loop delay at 10 kHz is about 1e-4 s: small against "
-              "closed-loop time constants of 0.3 s and more, less so against the observers' 3-10 ms, which is "
-              "why the observer runs differ more; a settling time, a threshold crossing, is the most sensitive "
-              f"figure. Verdict: **{'agree' if agr['agree'] else 'DISAGREE'}**."]
+              f"Tolerances, the same for every run: {100 * tol['phi_rel']:g}% of the run's largest |phi| and "
+              f"{100 * tol['x_rel']:g}% of its largest |x| along the trajectory, {100 * tol['cell_rel']:g}% on every "
+              "figure of Tables 2 and 3 (minimum errors excluded), and condition 1's peak force below the ideal "
+              "rig's force limit (so that the limit never acts). Measured, as a share of the tolerance: phi at most "
+              + "; x at most ".join(f"{r[f'max_abs_{k}']:.2g} {u} of {r[f'tol_{k}']:.2g} ({r[f'max_abs_{k}'] / r[f'tol_{k}']:.2g}, "
+                                   f"{name})" for k, u in (("phi_rad", "rad"), ("x_m", "m")) for name, r in [share[k]])
+              + f"; figures at most {100 * max(cells):.2g}% ({max(cells) / tol['cell_rel']:.2g})."]
+    conv = [(name, r) for name, r in runs_ if "convergence" in r]
+    if conv:
+        lines += ["", _convergence_text(agr, conv)]
+    lines += ["", f"Verdict: **{'agree' if agr['agree'] else 'DISAGREE'}**."]
+    return lines
+
+
+def _convergence_text(agr: Mapping[str, Any], conv: list[tuple[str, Any]]) -> str:
+    """The observer runs again at the fine tick: which part of the difference is the sampling, which is not."""
+    ts, f_ms = agr["transient_s"], 1e3 * agr["fine_period_s"]
+
+    def ratio(r: Mapping[str, Any], part: str, k: str) -> float:
+        c = r["convergence"]
+        return c["coarse"][part][k] / c["fine"][part][k] if c["fine"][part][k] > 0 else float("inf")
+
+    parts = []
+    for name, r in conv:
+        c = r["convergence"]
+        parts.append(f"{name}: over [0, {ts:g}] s phi {c['coarse']['transient']['phi']:.2g} -> "
+                     f"{c['fine']['transient']['phi']:.2g} rad (/{ratio(r, 'transient', 'phi'):.3g}), x "
+                     f"{c['coarse']['transient']['x']:.2g} -> {c['fine']['transient']['x']:.2g} m "
+                     f"(/{ratio(r, 'transient', 'x'):.3g}); after {ts:g} s x {c['coarse']['rest']['x']:.2g} -> "
+                     f"{c['fine']['rest']['x']:.2g} m")
+    first = all(1.6 <= ratio(r, "transient", k) <= 2.5 for _, r in conv for k in ("phi", "x"))
+    lsb = max(r["force_lsb_n"] for _, r in conv)
+    bound = 0.5 * lsb / abs(agr["lqr_k_x"])
+    stuck = [(name, r) for name, r in conv if ratio(r, "rest", "x") < 1.6]  # not halving: not the sampling
+    rest = max((r["convergence"][lab]["rest"]["x"] for _, r in stuck for lab in ("coarse", "fine")), default=0.0)
+    text = (f"The disturbance-free observer runs again with sensor and firmware every {f_ms:g} ms instead of 0.1 ms: "
+            + "; ".join(parts) + ". ")
+    text += ("Over the start-up transient, where the differences peak, halving the tick halves them: they are the "
+             "first-order sampling error of the rig's discrete loop (an effective delay of about one tick; the "
+             "differentiator's run, with the faster start-up, shows it most), converging to condition 1, not an "
+             "error the rig adds. " if first else
+             "Over the start-up transient the differences do not halve with the tick: part of them is not sampling. ")
+    if not stuck:
+        return text + f"After {ts:g} s the cart differences halve too."
+    text += (f"After {ts:g} s the cart differences of {', '.join(n for n, _ in stuck)} do not scale with the tick; "
+             f"they stay below {rest:.2g} m, within "
+             f"the {bound:.2g} m that the force command's {lsb:g} N step can cause (a rounding bias of at most half a "
+             f"step, against the LQR's cart gain |K_x| = {abs(agr['lqr_k_x']):.3g} N/m)." if rest <= bound else
+             f"After {ts:g} s the cart differences (up to {rest:.2g} m) exceed what the {lsb:g} N force step can "
+             f"explain ({bound:.2g} m).")
+    return text
+
+
+def _x_dot_cost_lines(cost: Mapping[str, Any]) -> list[str]:
+    if not cost:
+        return []
+    keys = ("rms_error", "max_error", "overshoot_x_m", "undershoot_phi_rad", "settling_time_x_s", "settling_time_phi_s")
+    lines = ["What estimating x_dot costs (condition 1 with the exact x_dot, as the tables, against condition 1 "
+             "with x_dot from a differentiator on x started at zero, as the realistic firmware does with an observer):",
+             "", "| run | max abs diff phi (rad) | max abs diff x (m) | " + " | ".join(f"{k}: exact / estimated"
+                                                                          for k in keys) + " |",
+             "|---" * (3 + len(keys)) + "|"]
+    for name, c in cost.items():
+        lines.append(f"| {name} | {c['max_abs_phi_rad']:.2g} | {c['max_abs_x_m']:.2g} | " + " | ".join(
+            f"{_num(c['figures'][k]['exact'])} / {_num(c['figures'][k]['hoicd_x_dot'])}" for k in keys) + " |")
     return lines
 
 
@@ -189,8 +243,8 @@ def render_report(results: Mapping[str, Any]) -> str:
         "1. **paper**: the continuous-time plant and controller (`controller.simulate`, RK45, rtol 1e-9, "
         f"sampled every {s['reference_dt'] * 1e3:g} ms). The law gets the exact x, x_dot and phi, and phi_dot "
         "either exact (Table 2) or from the observer, whose equations are integrated with the plant (Table 3). "
-        "This is the paper's model: every table, figure and claim below uses it. Only the check of condition "
-        "2 also runs the observer cases with x_dot estimated as the firmware does (a HOICD on x).",
+        "This is the paper's model: every table, figure and claim below uses it. A variant with x_dot "
+        "estimated as the realistic firmware does (a differentiator on x) shows what that estimate costs.",
         "2. **ideal rig**: the full HIL rig (FMU, I/O board, CAN codec and channel, firmware) with "
         + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_overrides"].items()) + "; in runs with an observer "
         + ", ".join(f"`{k}` = {v}" for k, v in s["ideal_observer_force"].items())
@@ -226,6 +280,8 @@ def render_report(results: Mapping[str, Any]) -> str:
         "## Condition 1 against condition 2: does the rig add error?",
         "",
         *_agreement_lines(results["agreement"]),
+        "",
+        *_x_dot_cost_lines(results["x_dot_cost"]),
         "",
         "## The paper's claims",
         "",

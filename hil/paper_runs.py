@@ -10,10 +10,12 @@ Conditions:
 - ``realistic_rig``: the default scenario (4096 counts per revolution, 0.1 mm, 1 Mbit/s with 50 us latency and
   10 us jitter, 1 kHz firmware, 100 N force limit).
 
-With an observer the firmware also estimates x_dot, by a second differentiator on the cart encoder, where the
-paper's model uses the exact x_dot. :data:`LIKE_FIRMWARE` names condition 1 run with that structure
-(``cart_velocity="hoicd"``): the like-for-like reference of the ideal rig's observer runs. The tables and
-claims keep the paper's exact x_dot.
+The rigs estimate x_dot from the cart encoder. The ideal rig uses the backward difference in every run
+(``controller.cart_velocity = "difference"``; at 10 kHz of a 10 um encoder it is the exact x_dot within the
+agreement tolerance), so that its tables compare directly with condition 1's exact x_dot. The realistic rig
+keeps the firmware's default (``auto``: the differentiator on x when an observer runs). :data:`LIKE_FIRMWARE`
+names condition 1 with x_dot from a continuous-time differentiator on x, as the realistic firmware: the report
+shows what estimating x_dot that way costs.
 
 Every function here is a plain module-level function of picklable arguments, so a process pool can run them.
 """
@@ -31,7 +33,7 @@ RIG_OVERRIDES: dict[str, dict[str, Any]] = {
     "ideal_rig": {
         "sensor.encoder_cpr": 2 ** 20, "sensor.cart_lsb_m": 1e-5, "sensor.period_s": 1e-4,
         "controller.period_s": 1e-4, "bus.bitrate": 100_000_000, "bus.latency_s": 0.0, "bus.jitter_s": 0.0,
-        "actuator.dac_lsb_n": 0.0, "actuator.u_max": 300.0,
+        "actuator.dac_lsb_n": 0.0, "actuator.u_max": 300.0, "controller.cart_velocity": "difference",
     },
     "realistic_rig": {},
 }

@@ -50,31 +50,38 @@ def test_paper_json_has_every_cell_of_tables_2_and_3_for_the_three_conditions(re
 
 
 def test_conditions_1_and_2_agree(reproduced):
-    """Each ideal-rig run against condition 1 of the same structure (with an observer: x_dot from a HOICD on
-    x, as the firmware). The rig's loop delay is about 1e-4 s (10 kHz sampling, 50 us controller phase, force
-    held 100 us): against closed-loop time constants of 0.3 s and observer time constants of 3-10 ms the
-    trajectories differ by at most about 1e-3 rad and 1.7e-3 m (a 0.04 N force step adds drift in the observer
-    runs), so 2e-3 along the trajectory and 2% on each figure (a settling time is a threshold crossing: the
-    most sensitive)."""
+    """Each ideal-rig run against the tabulated condition 1 run (the rig with backward-difference x_dot at 10
+    kHz, condition 1 with the exact x_dot). The rig's loop delay is about one 0.1 ms tick: against the
+    differentiator's 280 N start-up the trajectories differ by up to about 0.6% of the run's largest |x| and
+    0.4% of its |phi| (measured, 10 s runs), halving at 20 kHz; so 1% along the trajectory, and 2% on each
+    figure of Tables 2 and 3 (a settling time is a threshold crossing: the most sensitive; measured up to 1%)."""
     _, _, doc = reproduced
     agreement = doc["agreement_paper_vs_ideal_rig"]
     assert agreement["agree"] is True
-    p, i = doc["table2"]["conditions"]["paper"], doc["table2"]["conditions"]["ideal_rig"]
-    for row in TABLE2_ROWS:
-        for group in TABLE2_GROUPS:
-            for col in TABLE2_COLUMNS:
-                a, b = p[row][group][col]["ours"], i[row][group][col]["ours"]
-                assert b == pytest.approx(a, rel=0.02), (row, group, col)
-    like, rig = doc["metrics_paper_hoicd_x_dot"], doc["metrics"]["ideal_rig"]
+    metrics = doc["metrics"]
+    for table, keys in (("table2", None), ("table3", None)):
+        p, i = doc[table]["conditions"]["paper"], doc[table]["conditions"]["ideal_rig"]
+        cells = ([(r, g, c) for r in TABLE2_ROWS for g in TABLE2_GROUPS for c in TABLE2_COLUMNS] if table == "table2"
+                 else [(r, c) for r in TABLE3_ROWS for c in TABLE3_COLUMNS if "minimum" not in r])
+        for cell in cells:
+            a, b = p, i
+            for k in cell:
+                a, b = a[k], b[k]
+            assert b["ours"] == pytest.approx(a["ours"], rel=0.02), cell
     for exp in ("observers", "observers_disturbed"):
         for obs in ("hoicd", "eso"):
-            for key in ("rms_error", "max_error", "response_s", "settling_time_x_s", "settling_time_phi_s",
-                        "overshoot_x_m", "undershoot_phi_rad"):
-                assert rig[exp][obs][key] == pytest.approx(like[exp][obs][key], rel=0.02), (exp, obs, key)
+            for key in ("settling_time_x_s", "settling_time_phi_s", "overshoot_x_m", "undershoot_phi_rad"):
+                assert metrics["ideal_rig"][exp][obs][key] == pytest.approx(metrics["paper"][exp][obs][key], rel=0.02)
             # the ideal rig's force limit stays out of reach of what the observers ask for at start-up
-            assert rig[exp][obs]["peak_abs_u_n"] < agreement["runs"][f"{exp}/{obs}"]["u_max_rig_n"]
+            assert metrics["ideal_rig"][exp][obs]["peak_abs_u_n"] < agreement["runs"][f"{exp}/{obs}"]["u_max_rig_n"]
     for name, run in agreement["runs"].items():
-        assert run["max_abs_phi_rad"] <= 2e-3 and run["max_abs_x_m"] <= 2e-3, name
+        phi = max(abs(metrics["paper"][name.split("/")[0]][name.split("/")[1]]["undershoot_phi_rad"]), 0.349)
+        assert run["max_abs_phi_rad"] <= 0.01 * phi and run["tol_phi_rad"] == pytest.approx(0.01 * phi, rel=1e-3)
+        assert run["max_abs_x_m"] <= run["tol_x_m"] <= 0.01 * 1.0, name  # 1% of a cart excursion under 1 m
+    for name in ("observers/hoicd", "observers/eso"):  # the sampling error halves with the tick
+        conv = agreement["runs"][name]["convergence"]
+        for k in ("phi", "x"):
+            assert conv["coarse"]["transient"][k] / conv["fine"]["transient"][k] == pytest.approx(2.0, rel=0.25)
 
 
 def test_claims_in_json_are_computed_from_the_metrics(reproduced):
