@@ -38,16 +38,24 @@ def run(args: argparse.Namespace) -> int:
 
     fmu = str(build_fmu())
     start = {"phi0": 0.3}
-    t_sim = _best(lambda: fmpy.simulate_fmu(fmu, fmi_type="CoSimulation", stop_time=10.0, output_interval=1e-3,
-                                            start_values=start), args.repeat)
     sc = load_scenario(None, ["run.progress=false"])
     with tempfile.TemporaryDirectory() as tmp:
         run_scenario(sc, Path(tmp) / "warm")  # warm caches (design, FMU extraction, imports)
-        t_rec = _best(lambda: run_scenario(sc, Path(tmp) / "rec"), args.repeat)
-        t_bare = _best(lambda: run_scenario(sc, None, record=False), args.repeat)
         cmd = [sys.executable, "-m", "hil.cli", "run", "--quiet", "--set", "run.duration_s=0.001",
                "--set", "record.rerun=false", "--overwrite", "--out", str(Path(tmp) / "startup")]
-        t_start = _best(lambda: subprocess.run(cmd, check=True, capture_output=True), args.repeat)
+        jobs = {
+            "sim": lambda: fmpy.simulate_fmu(fmu, fmi_type="CoSimulation", stop_time=10.0, output_interval=1e-3,
+                                             start_values=start),
+            "rec": lambda: run_scenario(sc, Path(tmp) / "rec"),
+            "bare": lambda: run_scenario(sc, None, record=False),
+            "start": lambda: subprocess.run(cmd, check=True, capture_output=True),
+        }
+        # interleaved rounds, best of each: a busy spell of the shared machine hits all of them alike
+        best = {name: float("inf") for name in jobs}
+        for _ in range(args.repeat):
+            for name, job in jobs.items():
+                best[name] = min(best[name], _best(job, 1))
+    t_sim, t_rec, t_bare, t_start = best["sim"], best["rec"], best["bare"], best["start"]
     print(f"simulate_fmu, 10 s at 1 ms (CS):           {t_sim * 1e3:8.1f} ms")
     print(f"rig, default 10 s, lockstep, recording:     {t_rec * 1e3:8.1f} ms   "
           f"ratio {t_rec / t_sim:5.2f} x simulate_fmu (target <= 8)  {10.0 / t_rec:6.1f} x real time")
