@@ -98,8 +98,7 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
     rec = rr.RecordingStream(application_id, recording_id=recording_name)
     rec.save(str(path), default_blueprint=blueprint())
     t = arrays["t"]
-    if t.size == 0:
-        rec.flush() if hasattr(rec, "flush") else None
+    if t.size == 0:  # interrupted before the first tick: an empty recording with its blueprint
         return
     times = [rr.TimeColumn("sim_time", duration=t)]
 
