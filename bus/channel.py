@@ -367,10 +367,23 @@ class Channel:
         """Time of the next delivery (``math.inf`` if nothing is queued or in flight)."""
         if self._next_time is None:
             best = self._deliveries[0][0] if self._deliveries else math.inf
-            if self._state.pending:
-                best = min(best, self._run(self._state.clone(), best, False))
+            st = self._state
+            if len(st.pending) == 1 and not st.pending[0].errors:
+                best = min(best, self._lone_delivery(st, st.pending[0], best))
+            elif st.pending:
+                best = min(best, self._run(st.clone(), best, False))
             self._next_time = best
         return self._next_time
+
+    def _lone_delivery(self, st: _BusState, f: _Frame, limit: float) -> float:
+        """What ``_run`` on a scratch copy gives for one waiting frame without wire errors, without the copy
+        (the usual case: one node's frame waiting for an idle bus)."""
+        start = st.free_at if st.free_at > f.t else f.t
+        if start >= limit or f.dropped:
+            return math.inf
+        t_del = start + (f.bits - IFS_BITS) * self._bit_s + f.delay
+        last = st.last_delivery
+        return min(max(t_del, last[node]) for node in self.nodes if node != f.sender)
 
     def pop_due(self, t: float) -> list[Delivery]:
         """Deliveries with delivery time <= ``t``, in delivery order; the channel time moves to ``t``."""
