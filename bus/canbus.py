@@ -123,6 +123,9 @@ class RealtimeLink:
         self._log = log
         self._log_node = getattr(log, "node", "controller")
 
+    def flush_log(self) -> None:
+        """Nothing to do: a real bus's frames are logged as they are seen."""
+
     def bus(self, node: str) -> can.BusABC:
         try:
             return self._buses[node]

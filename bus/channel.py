@@ -35,6 +35,7 @@ a lower-ID frame submitted at the same instant still wins arbitration.
 """
 from __future__ import annotations
 
+import bisect
 import heapq
 import itertools
 import math
@@ -135,6 +136,29 @@ class Delivery:
         return self.msg
 
 
+_new_object = object.__new__
+
+
+def data_frame(can_id: int, data: bytes, timestamp: float, *, is_rx: bool = False) -> can.Message:
+    """A classical base-format data frame, the Message ``can.Message(...)`` would build, without its argument
+    checks (a third of the cost: the rig builds two or three per millisecond). For frames that are valid by
+    construction only: an 11-bit ID and at most 8 bytes, as the codec's frames are."""
+    m = _new_object(can.Message)
+    m.timestamp = timestamp
+    m.arbitration_id = can_id
+    m.is_extended_id = m.is_remote_frame = m.is_error_frame = m.is_fd = False
+    m.bitrate_switch = m.error_state_indicator = False
+    m.is_rx = is_rx
+    m.channel = None
+    m.dlc = len(data)
+    m.data = bytearray(data)
+    return m
+
+
+#: Log events buffered before they are sorted and written (bounded memory, amortised ordering).
+LOG_BATCH = 2048
+
+
 class _Frame:
     """A submitted frame with its pre-drawn fate."""
 
@@ -200,7 +224,7 @@ class Channel:
         self._bit_s = 1.0 / config.bitrate
         self._state = _BusState(0.0, [], {}, {n: -math.inf for n in self.nodes})
         self._deliveries: list = []  # heap of (time, seq, Delivery)
-        self._log_events: list = []  # heap of (time, seq, Message) not yet written to the log
+        self._log_events: list = []  # (time, seq, Message) not yet written to the log, in no order
         self._now = -math.inf
         self._seq = 0
         self._burst_left = 0
@@ -327,14 +351,13 @@ class Channel:
         if self.log is not None:
             err = can.Message(timestamp=end, arbitration_id=0, is_error_frame=True, dlc=0,
                               is_rx=f.sender != self._log_node)
-            heapq.heappush(self._log_events, (end, self._next_seq(), err))
+            self._log_events.append((end, self._next_seq(), err))
 
     def _on_wire(self, start: float, eof: float, f: _Frame, t_del: float | None) -> None:
         self.busy_time_s += f.bits * self._bit_s
         if f.sender == self._log_node and self.log is not None:
-            tx = can.Message(timestamp=eof, arbitration_id=f.msg.arbitration_id, is_extended_id=False,
-                             data=bytes(f.msg.data), is_rx=False)
-            heapq.heappush(self._log_events, (eof, self._next_seq(), tx))
+            tx = data_frame(f.msg.arbitration_id, f.msg.data, eof)
+            self._log_events.append((eof, self._next_seq(), tx))
         if t_del is None:
             self.frames_dropped += 1
             return
@@ -381,9 +404,16 @@ class Channel:
         start = st.free_at if st.free_at > f.t else f.t
         if start >= limit or f.dropped:
             return math.inf
-        t_del = start + (f.bits - IFS_BITS) * self._bit_s + f.delay
+        bit_s = self._bit_s
+        t_del = (start + f.bits * bit_s) - IFS_BITS * bit_s + f.delay  # the very float operations of _run
         last = st.last_delivery
-        return min(max(t_del, last[node]) for node in self.nodes if node != f.sender)
+        earliest = math.inf
+        for node in self.nodes:
+            if node != f.sender:
+                t_node = last[node] if last[node] > t_del else t_del
+                if t_node < earliest:
+                    earliest = t_node
+        return earliest
 
     def pop_due(self, t: float) -> list[Delivery]:
         """Deliveries with delivery time <= ``t``, in delivery order; the channel time moves to ``t``."""
@@ -412,9 +442,27 @@ class Channel:
         events = self._log_events
         for d in out:
             if d.receiver == self._log_node:
-                heapq.heappush(events, (d.msg.timestamp, self._next_seq(), d.msg))
-        while events and events[0][0] <= t:
-            self.log.on_message_received(heapq.heappop(events)[2])
+                events.append((d.msg.timestamp, self._next_seq(), d.msg))
+        if len(events) >= LOG_BATCH:
+            self._flush_log(t)
+
+    def _flush_log(self, t: float) -> None:
+        """Write the log's events up to time ``t`` in time order (then submission order); later ones wait.
+
+        Events are kept unordered and sorted once per batch: a heap push and pop per frame cost more.
+        """
+        events = self._log_events
+        events.sort()
+        n = bisect.bisect_right(events, (t, math.inf))
+        write = self.log.on_message_received
+        for event in events[:n]:
+            write(event[2])
+        del events[:n]
+
+    def flush_log(self) -> None:
+        """Write every logged event up to the channel's time (call before closing the log)."""
+        if self.log is not None:
+            self._flush_log(self._now)
 
     # -- statistics ------------------------------------------------------------------------------------------
     def bus_load(self, elapsed_s: float) -> float:
@@ -491,6 +539,10 @@ class LockstepLink:
         """Feed ``log`` the traffic (see :meth:`Channel.attach_log`)."""
         self.channel.attach_log(log)
 
+    def flush_log(self) -> None:
+        """Write what the log holds up to now (see :meth:`Channel.flush_log`)."""
+        self.channel.flush_log()
+
     def bus(self, node: str) -> can.BusABC:
         """The python-can bus of ``node`` (``"plant"`` or ``"controller"``)."""
         try:
@@ -522,7 +574,8 @@ class LockstepLink:
         return self.bus(node).recv(0)
 
     def shutdown(self) -> None:
-        """Shut the python-can buses down; safe to call twice."""
+        """Write what the log holds up to now, shut the python-can buses down; safe to call twice."""
+        self.channel.flush_log()
         for bus in self._buses.values():
             bus.shutdown()
 

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-import can
 import numpy as np
 
 from hil.recorder import RunBuffers
@@ -109,6 +108,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
         interrupted = True
     finally:
         if log is not None:
+            rig.link.flush_log()
             log.stop()
         rig_stats = loop.stats()
         rig.close()
@@ -161,6 +161,7 @@ class _Loop:
         }
 
     def run(self) -> None:
+        from bus.channel import data_frame
         from hil.disturbance import white_noise_samples
 
         rig, sc, buf = self.rig, self.rig.scenario, self.buffers
@@ -240,8 +241,7 @@ class _Loop:
             if t_sensor <= t:
                 x, _, phi, _ = plant.read()
                 data = io.sample(x, phi, plant.at_stop if has_stop else False)
-                link.send("plant", t, can.Message(arbitration_id=enc_id, data=data, is_extended_id=False,
-                                                  timestamp=t))
+                link.send("plant", t, data_frame(enc_id, data, t))
                 self.sent += 1
                 k_s += 1
                 t_sensor = k_s * ts
@@ -249,8 +249,7 @@ class _Loop:
                 if realtime:
                     lateness.append(time.perf_counter() - (wall0 + t))
                 for can_id, data in fw.tick(t):
-                    link.send("controller", t, can.Message(arbitration_id=can_id, data=data,
-                                                           is_extended_id=False, timestamp=t))
+                    link.send("controller", t, data_frame(can_id, data, t))
                     self.sent += 1
                 x, x_dot, phi, phi_dot = plant.read()
                 row((t, x, x_dot, phi, phi_dot, fw.phi_meas, fw.phi_dot_hat, fw.u_cmd, io.u_applied,

@@ -351,3 +351,39 @@ def test_open_bus_virtual() -> None:
     with open_bus("virtual", "bus-test-open", 500_000) as a, open_bus("virtual", "bus-test-open") as b:
         a.send(_msg(0x100, b"\x01"))
         assert bytes(b.recv(1.0).data) == b"\x01"
+
+
+def test_data_frame_is_the_message_python_can_builds() -> None:
+    from bus.channel import data_frame
+
+    for can_id, data, t, rx in ((0x100, bytes(range(7)), 0.0125, False), (0x7FF, b"", 3.5, True),
+                                (0x0, bytes(8), 0.0, False)):
+        ours = data_frame(can_id, data, t, is_rx=rx)
+        ref = can.Message(arbitration_id=can_id, data=data, is_extended_id=False, timestamp=t, is_rx=rx)
+        for slot in can.Message.__slots__:
+            if slot != "__weakref__":
+                assert getattr(ours, slot) == getattr(ref, slot), slot
+        assert ours.equals(ref) and isinstance(ours.data, bytearray)
+
+
+def test_lone_frame_prediction_is_the_planner_s_to_the_bit() -> None:
+    """The shortcut for one waiting frame must give exactly the planner's delivery time (else the master
+    would wake at a time where nothing is due)."""
+    import random as _random
+
+    rnd = _random.Random(4)
+    ch = Channel(ChannelConfig(latency_s=37e-6, jitter_s=13e-6, bitrate=500_000, seed=2), nodes=("a", "b", "c"))
+    t = 0.0
+    checked = 0
+    for _ in range(2000):
+        t += rnd.choice((0.0, 3e-5, 1.7e-4, 1e-3))
+        ch.pop_due(t)
+        ch.submit(t, _msg(rnd.choice((0x100, 0x110, 0x200)), bytes(rnd.randrange(256) for _ in range(7))),
+                  rnd.choice(("a", "b", "c")))
+        st = ch._state
+        if len(st.pending) == 1:
+            best = ch._deliveries[0][0] if ch._deliveries else math.inf
+            expected = min(best, ch._run(st.clone(), best, False))
+            assert ch.next_event_time() == expected
+            checked += 1
+    assert checked > 500  # the other submissions found the bus busy or frames queued: the planner's case
