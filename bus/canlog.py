@@ -96,6 +96,10 @@ class CanLogWriter(can.Listener):
         if msg.timestamp < self.origin:
             raise BusError(f"CAN log '{self.path}': frame at t={msg.timestamp!r} s is before the log's "
                            f"origin {self.origin!r} s")
+        if msg.channel is not None and not isinstance(msg.channel, int):
+            # a bus's channel name ("vcan0", a virtual channel): the log numbers its one channel itself, and
+            # python-can's writers would parse the name for every frame
+            msg.channel = None
         self._writer.on_message_received(msg)
         self.frames += 1
 
