@@ -156,4 +156,4 @@ def _write_animation(rec: Any, t: np.ndarray, x: np.ndarray, phi: np.ndarray, po
     strips = np.stack([base, tip], axis=1)  # (n, 2 points, 2)
     rec.log("/animation/pole", rr.LineStrips2D.from_fields(colors=[(214, 39, 40)], radii=[0.02]), static=True)
     rec.send_columns("/animation/pole", indexes=[rr.TimeColumn("sim_time", duration=ta)],
-                     columns=rr.LineStrips2D.columns(strips=list(strips)))
+                     columns=rr.LineStrips2D.columns(strips=strips))
