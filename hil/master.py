@@ -92,8 +92,8 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
             scenario.save(out_dir / "scenario.toml")
             if record:
                 log = outputs.open_can_log(scenario, out_dir)
-                if log is not None:
-                    rig.link.attach_log(log)
+                if log is not None:  # lockstep needs no time shift: the channel writes straight to the file
+                    rig.link.attach_log(log if scenario["run.mode"] == "realtime" else log.writer)
     except BaseException:
         rig.close()
         raise
