@@ -308,8 +308,10 @@ class Channel:
         With ``commit`` the outcomes are recorded; without, ``st`` is a scratch copy and the limit shrinks to
         the earliest delivery found (nothing starting later can be delivered earlier).
         """
-        earliest = math.inf
         bit_s = self._bit_s
+        if commit and len(st.pending) == 1 and not st.pending[0].errors:
+            return self._commit_lone(st, st.pending[0], limit, bit_s)
+        earliest = math.inf
         while st.pending:
             start, f = st.next_attempt()
             if start >= limit or (not commit and start >= earliest):
@@ -341,6 +343,29 @@ class Channel:
                     earliest = min(earliest, t_node)
             if commit:
                 self._on_wire(start, eof, f, t_del)
+        return earliest
+
+    def _commit_lone(self, st: _BusState, f: _Frame, limit: float, bit_s: float) -> float:
+        """``_run`` with commit for one waiting frame without wire errors (the usual case), step for step."""
+        start = st.free_at if st.free_at > f.t else f.t
+        if start >= limit:
+            return math.inf
+        st.pending.clear()
+        st.free_at = start + f.bits * bit_s
+        eof = st.free_at - IFS_BITS * bit_s
+        if f.dropped:
+            self._on_wire(start, eof, f, None)
+            return math.inf
+        t_del = eof + f.delay
+        earliest = math.inf
+        last = st.last_delivery
+        for node in self.nodes:
+            if node != f.sender:
+                t_node = last[node] if last[node] > t_del else t_del
+                last[node] = t_node
+                if t_node < earliest:
+                    earliest = t_node
+        self._on_wire(start, eof, f, t_del)
         return earliest
 
     def _on_error(self, start: float, end: float, f: _Frame, abandoned: bool) -> None:
