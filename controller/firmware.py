@@ -27,12 +27,11 @@ from typing import Any, Callable
 from bus.codec import (MODE_RUN, MODE_SAFE, RX_BAD_CRC, RX_BAD_LENGTH, RX_COUNTER_REPEAT, RX_COUNTER_SKIP, RX_OK,
                        CodecConfig, EncoderRx, ForceTx, FrameLayout, StatusTx)
 from controller.design import validate_gains
-from controller.laws import LAWS, OBSERVERS, make_law
+from controller.laws import LAWS, OBSERVER_INITS, OBSERVERS, check_choice, make_law
 from controller.observers import BackwardDifference, Eso, Hoicd
 from hil.errors import ConfigError
 
 STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
-OBSERVER_INITS = ("zero", "measured")
 CART_VELOCITIES = ("auto", "hoicd", "difference")
 
 
@@ -61,15 +60,10 @@ class Firmware:
                  timeout_s: float = 0.02, rearm_frames: int = 10, clock: Callable[[], float] | None = None,
                  status_period_s: float = 0.1, observer_init: str = "zero",
                  cart_velocity: str = "auto") -> None:
-        if law not in LAWS:
-            raise ConfigError(f"controller.law must be one of {', '.join(LAWS)}, got {law!r}")
-        if observer not in OBSERVERS:
-            raise ConfigError(f"controller.observer must be one of {', '.join(OBSERVERS)}, got {observer!r}")
-        if observer_init not in OBSERVER_INITS:
-            raise ConfigError(f"observer_init must be one of {', '.join(OBSERVER_INITS)}, got {observer_init!r}")
-        if cart_velocity not in CART_VELOCITIES:
-            raise ConfigError(f"controller.cart_velocity must be one of {', '.join(CART_VELOCITIES)}, "
-                              f"got {cart_velocity!r}")
+        check_choice("controller.law", law, LAWS)
+        check_choice("controller.observer", observer, OBSERVERS)
+        check_choice("observer_init", observer_init, OBSERVER_INITS)
+        check_choice("controller.cart_velocity", cart_velocity, CART_VELOCITIES)
         for name, value in (("period_s", period_s), ("u_max", u_max), ("timeout_s", timeout_s),
                             ("status_period_s", status_period_s)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):

@@ -18,6 +18,13 @@ from hil.errors import ConfigError
 
 LAWS = ("lqr", "ts", "integrated", "ref11")
 OBSERVERS = ("none", "hoicd", "eso")
+OBSERVER_INITS = ("zero", "measured")
+
+
+def check_choice(field: str, value: object, choices: tuple[str, ...]) -> None:
+    """Refuse a value outside ``choices`` with one line naming the field and the value."""
+    if value not in choices:
+        raise ConfigError(f"{field} must be one of {', '.join(choices)}, got {value!r}")
 
 Law = Callable[[float, float, float, float], float]
 
@@ -102,6 +109,5 @@ _FACTORIES = {"lqr": lqr, "ts": ts, "integrated": integrated, "ref11": ref11}
 
 def make_law(name: str, gains: dict[str, Any]) -> Law:
     """The law `name` (one of LAWS) built from a gains document."""
-    if name not in _FACTORIES:
-        raise ConfigError(f"controller.law must be one of {', '.join(LAWS)}, got {name!r}")
+    check_choice("controller.law", name, LAWS)
     return _FACTORIES[name](gains)

@@ -16,10 +16,9 @@ from typing import Any, Callable
 import numpy as np
 
 from controller import observers as obs
-from controller.laws import OBSERVERS, make_law
+from controller.laws import OBSERVER_INITS, OBSERVERS, check_choice, make_law
 from hil.errors import ConfigError
 
-OBSERVER_INITS = ("zero", "measured")
 CART_VELOCITIES = ("exact", "hoicd")
 
 
@@ -51,12 +50,9 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
 
     from plant_fmu import reference
 
-    if observer not in OBSERVERS:
-        raise ConfigError(f"controller.observer must be one of {', '.join(OBSERVERS)}, got {observer!r}")
-    if observer_init not in OBSERVER_INITS:
-        raise ConfigError(f"observer_init must be one of {', '.join(OBSERVER_INITS)}, got {observer_init!r}")
-    if cart_velocity not in CART_VELOCITIES:
-        raise ConfigError(f"cart_velocity must be one of {', '.join(CART_VELOCITIES)}, got {cart_velocity!r}")
+    check_choice("controller.observer", observer, OBSERVERS)
+    check_choice("observer_init", observer_init, OBSERVER_INITS)
+    check_choice("cart_velocity", cart_velocity, CART_VELOCITIES)
     if not (duration > 0 and sample_dt > 0):
         raise ConfigError(f"duration and sample_dt must be positive, got {duration!r}, {sample_dt!r}")
     if d_hold_s is None and d_fn is not None:
