@@ -81,6 +81,17 @@ def test_reference_scenario_has_impacts_and_releases(reference: tuple[list, list
     assert [s for _, s in switches] == [0, 1, 0]
 
 
+def _assert_follows(got: np.ndarray, ts: np.ndarray, segments: list, switches: list) -> np.ndarray:
+    """Away from the switching instants the trajectories agree tightly (at them, the state jumps); returns
+    when the reference holds the cart at a stop, for the caller's at_stop check."""
+    ref = _evaluate(segments, ts)
+    near = np.zeros(len(ts), bool)
+    for t_sw, _ in switches:
+        near |= np.abs(ts - t_sw) <= 1e-3
+    assert np.max(np.abs(got - ref)[~near]) < 1e-6
+    return np.array([any(a < t <= b for a, b in _held_intervals(switches)) for t in ts])
+
+
 def test_cs_follows_the_hybrid_reference(fmu_path: Path, reference: tuple[list, list]) -> None:
     segments, switches = reference
     ts, got, at_stop = np.arange(1, 4001) * 1e-3, [], []
@@ -93,13 +104,7 @@ def test_cs_follows_the_hybrid_reference(fmu_path: Path, reference: tuple[list, 
             x, v = got[-1][:2]
             assert abs(x) <= L and (not at_stop[-1] or (abs(x) == L and v == 0.0))
     got = np.array(got)
-    ref = _evaluate(segments, ts)
-    # away from the switching instants the trajectories agree tightly; at them, the state jumps
-    near = np.zeros(len(ts), bool)
-    for t_sw, _ in switches:
-        near |= np.abs(ts - t_sw) <= 1e-3
-    assert np.max(np.abs(got - ref)[~near]) < 1e-6
-    expected_stop = np.array([any(a < t <= b for a, b in _held_intervals(switches)) for t in ts])
+    expected_stop = _assert_follows(got, ts, segments, switches)
     assert np.mean(np.array(at_stop) == expected_stop) > 0.99
 
 
@@ -150,11 +155,7 @@ def test_cs_releases_when_a_new_input_pulls_the_held_cart_off_the_stop(fmu_path:
             plant.do_step(1e-3)
             got.append(plant.read())
             at_stop.append(plant.at_stop)
-    got, ref = np.array(got), _evaluate(segments, ts)
-    near = np.zeros(len(ts), bool)
-    for t_sw, _ in switches:
-        near |= np.abs(ts - t_sw) <= 1e-3
-    assert np.max(np.abs(got - ref)[~near]) < 1e-6
-    expected_stop = np.array([any(a < t <= b for a, b in _held_intervals(switches)) for t in ts])
+    got = np.array(got)
+    expected_stop = _assert_follows(got, ts, segments, switches)
     assert np.mean(np.array(at_stop) == expected_stop) > 0.99
     assert not at_stop[1500] and got[1600, 0] < L - 0.01  # 0.1 s after the reversal it is on its way
