@@ -67,6 +67,28 @@ def write_metrics(path: Path, metrics: Mapping[str, Any]) -> None:
     Path(path).write_text(json.dumps(clean(dict(metrics)), indent=2, sort_keys=True) + "\n")
 
 
+# (entity, trace column, legend, colour) of every time series in the recording
+SERIES = (
+    ("/angle/true", "phi", "phi true", (31, 119, 180)),
+    ("/angle/measured", "phi_meas", "phi measured", (255, 127, 14)),
+    ("/angular_velocity/true", "phi_dot", "phi_dot true", (31, 119, 180)),
+    ("/angular_velocity/estimated", "phi_dot_hat", "phi_dot estimated", (214, 39, 40)),
+    ("/angular_velocity/error", "phi_dot_error", "estimate error", (127, 127, 127)),
+    ("/cart/x", "x", "x true (m)", (44, 160, 44)),
+    ("/cart/x_measured", "x_meas", "x measured (m)", (188, 189, 34)),
+    ("/cart/x_dot", "x_dot", "x_dot true (m/s)", (148, 103, 189)),
+    ("/cart/x_dot_estimated", "x_dot_hat", "x_dot estimated (m/s)", (140, 86, 75)),
+    ("/force/commanded", "u_cmd", "commanded", (214, 39, 40)),
+    ("/force/applied", "u_applied", "applied", (31, 119, 180)),
+    ("/force/disturbance", "d", "disturbance d", (127, 127, 127)),
+    ("/firmware/state", "state", "state (0 init, 1 run, 2 safe)", (23, 190, 207)),
+    ("/bus/frames_sent", "sent", "sent", (31, 119, 180)),
+    ("/bus/frames_delivered", "delivered", "delivered", (44, 160, 44)),
+    ("/bus/frames_dropped", "dropped", "dropped", (214, 39, 40)),
+    ("/bus/frames_rejected", "rejected", "rejected", (255, 127, 14)),
+)
+
+
 def blueprint() -> Any:
     """The dashboard shown when the recording is opened."""
     import rerun.blueprint as rrb
@@ -104,28 +126,10 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
         return
     times = [rr.TimeColumn("sim_time", duration=t)]
 
-    def series(entity: str, values: np.ndarray, name: str, color: tuple[int, int, int]) -> None:
+    for entity, column, name, color in SERIES:
+        values = arrays["phi_dot_hat"] - arrays["phi_dot"] if column == "phi_dot_error" else arrays[column]
         rec.log(entity, rr.SeriesLines(names=name, colors=[color]), static=True)
         rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
-
-    series("/angle/true", arrays["phi"], "phi true", (31, 119, 180))
-    series("/angle/measured", arrays["phi_meas"], "phi measured", (255, 127, 14))
-    series("/angular_velocity/true", arrays["phi_dot"], "phi_dot true", (31, 119, 180))
-    series("/angular_velocity/estimated", arrays["phi_dot_hat"], "phi_dot estimated", (214, 39, 40))
-    series("/angular_velocity/error", arrays["phi_dot_hat"] - arrays["phi_dot"], "estimate error",
-           (127, 127, 127))
-    series("/cart/x", arrays["x"], "x true (m)", (44, 160, 44))
-    series("/cart/x_measured", arrays["x_meas"], "x measured (m)", (188, 189, 34))
-    series("/cart/x_dot", arrays["x_dot"], "x_dot true (m/s)", (148, 103, 189))
-    series("/cart/x_dot_estimated", arrays["x_dot_hat"], "x_dot estimated (m/s)", (140, 86, 75))
-    series("/force/commanded", arrays["u_cmd"], "commanded", (214, 39, 40))
-    series("/force/applied", arrays["u_applied"], "applied", (31, 119, 180))
-    series("/force/disturbance", arrays["d"], "disturbance d", (127, 127, 127))
-    series("/firmware/state", arrays["state"], "state (0 init, 1 run, 2 safe)", (23, 190, 207))
-    series("/bus/frames_sent", arrays["sent"], "sent", (31, 119, 180))
-    series("/bus/frames_delivered", arrays["delivered"], "delivered", (44, 160, 44))
-    series("/bus/frames_dropped", arrays["dropped"], "dropped", (214, 39, 40))
-    series("/bus/frames_rejected", arrays["rejected"], "rejected", (255, 127, 14))
     if buffers.frame_t:
         ft = np.asarray(buffers.frame_t, dtype=float)
         rec.log("/bus/latency_us", rr.SeriesPoints(names="frame latency (us)", marker_sizes=1.0), static=True)
