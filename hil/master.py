@@ -342,7 +342,7 @@ class _Loop:
             d_step, d_samples = INF, [0.0]
         n_d = len(d_samples)
         enc_id, force_id = io.encoder_id, io.force_id
-        row = buf.rows.append  # one tuple per tick in recorder.ROW_COLUMNS order
+        row = buf.flat.extend  # one tuple per tick in recorder.ROW_COLUMNS order, stored as doubles
         f_t, f_lat = buf.frame_t, buf.frame_latency
         in_t, in_u, in_d = buf.input_t, buf.input_u, buf.input_d
         channel = link.channel

@@ -6,6 +6,7 @@ metrics and the resolved scenario are written beside the recording; the CAN log 
 """
 from __future__ import annotations
 
+import array
 import json
 import math
 from dataclasses import dataclass
@@ -21,10 +22,16 @@ ROW_COLUMNS = TRACE_COLUMNS + EXTRA_COLUMNS
 
 
 class RunBuffers:
-    """Column buffers of one run: one row per controller tick, plus one row per delivered frame."""
+    """Column buffers of one run: one row per controller tick, plus one row per delivered frame.
+
+    A loop fills either ``rows`` (a tuple per tick) or ``flat`` (the same values one after the other, as
+    doubles: the lockstep loop's, no object per tick for the garbage collector to visit and one copy into the
+    columns at the end).
+    """
 
     def __init__(self) -> None:
         self.rows: list[tuple[float, ...]] = []  # one tuple per tick, in ROW_COLUMNS order
+        self.flat = array.array("d")  # or: the rows' values in order (extend with a tuple per tick)
         self.frame_t: list[float] = []
         self.frame_latency: list[float] = []
         self.input_t: list[float] = []  # every change of the FMU inputs (applied force, disturbance)
@@ -35,11 +42,14 @@ class RunBuffers:
         self.can_error_history: Mapping[str, Mapping[str, list]] | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        table = np.asarray(self.rows, dtype=float).reshape(-1, len(ROW_COLUMNS))
+        if self.flat:
+            table = np.frombuffer(self.flat, dtype=float).reshape(-1, len(ROW_COLUMNS))
+        else:
+            table = np.asarray(self.rows, dtype=float).reshape(-1, len(ROW_COLUMNS))
         return {name: table[:, i].copy() for i, name in enumerate(ROW_COLUMNS)}
 
     def __len__(self) -> int:
-        return len(self.rows)
+        return len(self.rows) + len(self.flat) // len(ROW_COLUMNS)
 
 
 def write_trace(path: Path, arrays: Mapping[str, np.ndarray]) -> None:

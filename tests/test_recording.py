@@ -168,3 +168,28 @@ def test_a_trip_is_counted_when_the_firmware_enters_fault(fmu_path, tmp_path):
     k = int(np.flatnonzero(state == 3.0)[0])
     assert np.all(trips[:k] == 0) and np.all(trips[k:] == 1)
     assert r.trace["t"][k] == pytest.approx(r.metrics["firmware"]["fault_time_s"], abs=1e-9)
+
+
+def test_flat_row_buffer_gives_the_columns_of_row_tuples():
+    """The lockstep loop's flat double buffer and the real-time loop's row tuples give the same arrays, bit for bit
+    (ints, NaN, infinities and signed zeros included)."""
+    from hil.recorder import ROW_COLUMNS, RunBuffers
+
+    rng = np.random.default_rng(13)
+    special = [0.0, -0.0, np.nan, np.inf, -np.inf, 5e-324, 1.7976931348623157e308]
+    rows = []
+    for _ in range(500):
+        values = [float(v) for v in rng.normal(size=len(ROW_COLUMNS)) * 10.0 ** rng.integers(-300, 300)]
+        values[-5:] = [int(v) for v in rng.integers(0, 2**31, size=5)]  # state and the counters are ints
+        values[int(rng.integers(0, 12))] = special[int(rng.integers(0, len(special)))]
+        rows.append(tuple(values))
+    by_rows, flat = RunBuffers(), RunBuffers()
+    for row in rows:
+        by_rows.rows.append(row)
+        flat.flat.extend(row)
+    a, b = by_rows.arrays(), flat.arrays()
+    assert len(by_rows) == len(flat) == len(rows)
+    assert list(a) == list(b) == list(ROW_COLUMNS)
+    for name in ROW_COLUMNS:
+        assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
+    assert RunBuffers().arrays()["t"].size == 0
