@@ -16,6 +16,7 @@ see docs/controller-design.md.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -82,6 +83,23 @@ def _flat(*arrays: np.ndarray) -> tuple[float, ...]:
     return tuple(float(v) for arr in arrays for v in np.asarray(arr).ravel())
 
 
+# The filters' coefficients by their exact arguments (typed: 1 and 1.0 are different keys): a sweep builds the
+# same observers for every run, and the matrix exponential (with the BLAS threads it wakes) is most of a
+# firmware's construction.
+@functools.lru_cache(maxsize=64, typed=True)
+def hoicd_coefficients(period_s: float, eps: float, alpha: tuple[float, ...]) -> tuple[float, ...]:
+    """Phi (3x3, row-major), G0 and G1 of the differentiator discretised over ``period_s``."""
+    phi, g0, g1 = foh_discretize(*hoicd_matrices(eps, alpha), period_s)
+    return _flat(phi, g0, g1)  # 9 + 3 + 3
+
+
+@functools.lru_cache(maxsize=64, typed=True)
+def eso_coefficients(period_s: float, eps: float, beta: tuple[float, ...]) -> tuple[float, ...]:
+    """Phi (3x3, row-major), G0 and G1 of y, G0 and G1 of v = b u of the ESO discretised over ``period_s``."""
+    phi, g0, g1 = foh_discretize(*eso_matrices(eps, beta), period_s)
+    return _flat(phi, g0[:, 0], g1[:, 0], g0[:, 1], g1[:, 1])  # columns of g0/g1: measurement y, then v = b u
+
+
 class Hoicd:
     """High-order integral-chain differentiator (default: triple pole at -1/eps = -100 rad/s)."""
 
@@ -90,8 +108,7 @@ class Hoicd:
     def __init__(self, period_s: float, eps: float = 0.01, alpha: Sequence[float] = (1, 3, 3)) -> None:
         _check(period_s, eps, alpha, "alpha")
         self.period_s, self.eps, self.alpha = period_s, eps, tuple(alpha)
-        phi, g0, g1 = foh_discretize(*hoicd_matrices(eps, alpha), period_s)
-        self._m = _flat(phi, g0, g1)  # 9 + 3 + 3
+        self._m = hoicd_coefficients(period_s, eps, self.alpha)
         self.reset(0.0)
 
     def reset(self, y0: float = 0.0) -> None:
@@ -133,9 +150,7 @@ class Eso:
             raise ConfigError(f"Eso plant parameters must be positive, got m_p={m_p!r}, m_c={m_c!r}, l={l!r}")
         self.period_s, self.eps, self.beta = period_s, eps, tuple(beta)
         self.m_p, self.m_c, self.l = float(m_p), float(m_c), float(l)
-        phi, g0, g1 = foh_discretize(*eso_matrices(eps, beta), period_s)
-        # columns of g0/g1: measurement y, then v = b u
-        self._m = _flat(phi, g0[:, 0], g1[:, 0], g0[:, 1], g1[:, 1])
+        self._m = eso_coefficients(period_s, eps, self.beta)
         self.reset(0.0)
 
     def reset(self, y0: float = 0.0) -> None:

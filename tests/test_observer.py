@@ -110,3 +110,23 @@ def test_observer_errors_against_table_3(errors):
     # the paper does not state the RMS window; over our 10 s both are below Table 3 (2.16, 6.58), same order
     assert 0.1 * 2.1564 < rms_h < 2.1564 and 0.1 * 6.5751 < rms_e < 6.5751
     assert rms_h < rms_e and max_h < max_e
+
+
+def test_cached_coefficients_equal_a_fresh_discretisation():
+    """The coefficient cache (keyed on the exact arguments) returns what foh_discretize computes now, on random
+    periods, time constants and gains, and a second observer gets the same numbers."""
+    from controller.observers import (Eso, Hoicd, _flat, eso_coefficients, eso_matrices, foh_discretize,
+                                      hoicd_coefficients, hoicd_matrices)
+
+    rng = np.random.default_rng(6)
+    for _ in range(20):
+        period, eps = float(rng.uniform(1e-4, 1e-2)), float(rng.uniform(1e-3, 0.1))
+        coeffs = tuple(float(c) for c in rng.uniform(0.5, 12.0, size=3))
+        phi, g0, g1 = foh_discretize(*hoicd_matrices(eps, coeffs), period)
+        assert hoicd_coefficients(period, eps, coeffs) == _flat(phi, g0, g1)
+        assert Hoicd(period, eps, coeffs).coefficients == Hoicd(period, eps, list(coeffs)).coefficients == \
+            _flat(phi, g0, g1)
+        phi, g0, g1 = foh_discretize(*eso_matrices(eps, coeffs), period)
+        fresh = _flat(phi, g0[:, 0], g1[:, 0], g0[:, 1], g1[:, 1])
+        assert eso_coefficients(period, eps, coeffs) == fresh
+        assert Eso(period, eps, coeffs).coefficients == fresh
