@@ -274,9 +274,8 @@ class _Frame:
     __slots__ = ("msg", "sender", "t", "key", "bits", "errors", "more", "dropped", "fault_bit", "delay",
                  "attempt")
 
-    def __init__(self, msg: can.Message, sender: str, t: float, seq: int, bits: int) -> None:
-        self.msg, self.sender, self.t, self.bits = msg, sender, t, bits
-        self.key = (msg.arbitration_id << 40) | seq  # arbitration: lowest ID, then first submitted
+    def __init__(self, msg: can.Message, sender: str, t: float, key: int, bits: int) -> None:
+        self.msg, self.sender, self.t, self.key, self.bits = msg, sender, t, key, bits
         self.errors: tuple[int, ...] = ()
         self.more = False  # every drawn attempt failed: the next ones are still to be drawn
         self.dropped = False
@@ -361,6 +360,9 @@ class Channel:
         self._p_attempt: dict[int, float] = {}  # frame bits -> probability that an attempt is hit
         self._fate = (config.burst_drop_rate, config.burst_length, config.drop_rate, config.latency_s,
                       config.jitter_s, config.payload_fault_rate, config.bit_error_rate)
+        # a frame's fate draws nothing but its bit errors when these are all zero (and no burst is under way)
+        self._draws = bool(config.burst_drop_rate or config.drop_rate or config.jitter_s or config.payload_fault_rate)
+        self._ifs_s = IFS_BITS * self._bit_s
         self._next_time: float | None = None  # next_event_time() until the state changes
         self._journal: list = []  # what a look-ahead changed: (frame, attempts) and (node, heap entry)
         self.frames_sent = 0
@@ -399,23 +401,24 @@ class Channel:
             node.refused += 1
             self.frames_dropped += 1
             return
-        self._seq += 1
+        self._seq = seq = self._seq + 1
         can_id, data = msg.arbitration_id, msg.data
         key = (can_id, bytes(data))
-        bits = self._bits_cache.get(key)
+        cache = self._bits_cache
+        bits = cache.get(key)
         if bits is None:
-            if len(self._bits_cache) >= 4096:
-                self._bits_cache.clear()
+            if len(cache) >= 4096:
+                cache.clear()
             n = len(data)
             if 0 <= can_id <= 0x7FF and n <= 8:  # frame_bits, its argument check and sum inline
                 bits = 34 + 8 * n + _stuff_bits(can_id, data) + TAIL_BITS + IFS_BITS
             else:
                 bits = frame_bits(can_id, data)  # raises the BusError that names the field
-            self._bits_cache[key] = bits
-        f = _Frame(msg, sender, t, self._seq, bits)
+            cache[key] = bits
+        f = _Frame(msg, sender, t, (can_id << 40) | seq, bits)  # arbitration: lowest ID, then first submitted
         # the frame's fate, drawn in a fixed order
         burst_rate, burst_length, drop_rate, latency, jitter, fault_rate, ber = self._fate
-        if burst_rate or drop_rate or jitter or fault_rate or self._burst_left:
+        if self._draws or self._burst_left:
             rnd = self._rng.random
             if self._burst_left > 0:
                 self._burst_left -= 1
@@ -594,8 +597,9 @@ class Channel:
             self._pending -= 1
             if not commit:
                 journal.append((win, entry))
-            end = start + f.bits * bit_s
-            eof = end - IFS_BITS * bit_s
+            on_bus = f.bits * bit_s
+            end = start + on_bus
+            eof = end - self._ifs_s
             self._free_at = end
             if win.tec:
                 self._set(win, win.tec - 1, win.rec, eof, commit)
@@ -606,7 +610,7 @@ class Channel:
                     self._set(rx, rx.tec, rx.rec - 1 if rx.rec <= PASSIVE_LIMIT else REC_AFTER_PASSIVE, eof,
                               commit)
             if commit:
-                self.busy_time_s += f.bits * bit_s
+                self.busy_time_s += on_bus
                 if self.log is not None and win.name == self._log_node:
                     self._log_events.append((eof, self._next_log_seq(),
                                              data_frame(f.msg.arbitration_id, f.msg.data, eof)))
