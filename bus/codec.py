@@ -35,7 +35,7 @@ from pathlib import Path
 import cantools
 import cantools.database
 
-from bus.dbc import DATA_ID_ATTRIBUTE, DATA_ID_MODE_ATTRIBUTE, load_database
+from bus.dbc import DATA_ID_ATTRIBUTE, DATA_ID_MODE_ATTRIBUTE, default_dbc_path, load_database
 from bus.errors import BusError, ConfigError
 
 # E2E_P01CheckStatusType, with AUTOSAR's values
@@ -692,9 +692,25 @@ def write_effective_dbc(cfg: CodecConfig | None, path: str | Path) -> Path:
         The file cannot be written.
     """
     out = Path(path)
-    db = effective_database(cfg)
+    cfg = CodecConfig() if cfg is None else cfg
     try:
-        cantools.database.dump_file(db, str(out), database_format="dbc")
+        source = Path(cfg.dbc_path if cfg.dbc_path is not None else default_dbc_path()).read_bytes()
+    except OSError:
+        effective_database(cfg)  # raises the BusError that names the source DBC
+        raise
+    try:
+        text = _effective_dbc_text(cfg, source)
+        # as cantools.database.dump_file writes a DBC: cp1252, Windows line endings already in the text
+        with open(out, "w", encoding="cp1252", newline="", errors="replace") as f:
+            f.write(text)
     except OSError as exc:
         raise BusError(f"cannot write DBC file '{out}': {exc.strerror or exc}") from exc
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _effective_dbc_text(cfg: CodecConfig, source: bytes) -> str:
+    """The text of :func:`effective_database`, by the config and the source DBC's content (every run of a sweep
+    writes the same file: cantools takes about 20 ms to read and write it)."""
+    del source  # the key: a changed file is read again
+    return effective_database(cfg).as_dbc_string()

@@ -20,7 +20,8 @@ from bus.codec import (
     usable,
     write_effective_dbc,
 )
-from bus.dbc import load_database
+from bus.dbc import default_dbc_path, load_database
+from bus.errors import BusError
 
 CFG = CodecConfig(encoder_cpr=1024, cart_lsb_m=1e-3, force_lsb_n=0.05)
 
@@ -80,3 +81,26 @@ def test_effective_database_is_a_fresh_copy() -> None:
     b = effective_database(CFG)
     assert b.get_message_by_name("ForceCommand").get_signal_by_name("Force").scale == pytest.approx(0.05)
     assert isinstance(b, cantools.database.can.Database)
+
+
+def test_written_dbc_is_byte_for_byte_what_cantools_dumps_and_follows_the_source_file(tmp_path: Path) -> None:
+    """The text cache (keyed on the config and the source DBC's bytes) writes what cantools.database.dump_file
+    writes for a fresh effective database, for random configs, repeated ones and an edited source DBC."""
+    rng = random.Random(17)
+    configs = [CodecConfig(encoder_cpr=rng.choice([256, 1024, 4096, 12345]), cart_lsb_m=rng.choice([1e-4, 1e-3, 3e-5]),
+                           force_lsb_n=rng.choice([0.01, 0.05, 0.2])) for _ in range(6)]
+    for k, cfg in enumerate(configs + configs):  # the second round comes from the cache
+        fresh = tmp_path / f"fresh{k}.dbc"
+        cantools.database.dump_file(effective_database(cfg), str(fresh), database_format="dbc")
+        assert write_effective_dbc(cfg, tmp_path / f"cached{k}.dbc").read_bytes() == fresh.read_bytes()
+    source = tmp_path / "source.dbc"
+    shipped = default_dbc_path().read_text(encoding="cp1252")
+    source.write_text(shipped, encoding="cp1252", newline="")
+    cfg = CodecConfig(dbc_path=str(source))
+    first = write_effective_dbc(cfg, tmp_path / "a.dbc").read_bytes()
+    source.write_text(shipped.replace('"Pendulum', '"The pendulum'), encoding="cp1252", newline="")  # a comment
+    second = write_effective_dbc(cfg, tmp_path / "b.dbc").read_bytes()
+    cantools.database.dump_file(effective_database(cfg), str(tmp_path / "c.dbc"), database_format="dbc")
+    assert second == (tmp_path / "c.dbc").read_bytes() and second != first
+    with pytest.raises(BusError, match="DBC file not found"):
+        write_effective_dbc(CodecConfig(dbc_path=str(tmp_path / "missing.dbc")), tmp_path / "d.dbc")
