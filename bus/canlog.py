@@ -130,6 +130,31 @@ class CanLogWriter(can.Listener):
         self._writer.on_message_received(msg)
         self.frames += 1
 
+    def write_many(self, msgs: list[can.Message]) -> None:
+        """Append messages in order: the same as :meth:`write` for each, with the checks and the BLF writer's
+        dispatch in one loop (the channel model hands its log a batch at a time)."""
+        if self._closed:
+            raise BusError(f"CAN log '{self.path}' is already closed")
+        if not self._started:
+            self._start()
+        origin, writer = self.origin, self._writer
+        add_frame = writer._add_can_message if self._blf else None
+        for msg in msgs:
+            if msg.timestamp < origin:
+                raise BusError(f"CAN log '{self.path}': frame at t={msg.timestamp!r} s is before the log's "
+                               f"origin {origin!r} s")
+            channel = msg.channel
+            if channel is not None and not isinstance(channel, int):
+                msg.channel = channel = None  # as write() does
+            if isinstance(msg, BusStateChange):
+                self._state_change(msg)
+                continue
+            if add_frame is not None and not msg.is_error_frame and not msg.is_fd:  # _BlfWriter's data frames
+                add_frame(msg)
+            else:
+                writer.on_message_received(msg)
+            self.frames += 1
+
     def _state_change(self, msg: BusStateChange) -> None:
         """A node's fault-confinement state in the log: BLF CAN_DRIVER_ERROR (TEC, REC and the state as the error
         code: 0 error active, 1 error passive, 2 bus-off), an ASC comment line; MF4 has no such record."""

@@ -375,7 +375,10 @@ class Channel:
         self.latency_max_s = 0.0
 
     def attach_log(self, log: Any) -> None:
-        """Start feeding ``log`` (a python-can listener) the traffic, as the ``log`` argument does."""
+        """Start feeding ``log`` (a python-can listener) the traffic, as the ``log`` argument does.
+
+        A log with a ``write_many(messages)`` method (:class:`bus.canlog.CanLogWriter`) gets each batch in one
+        call; any other listener one ``on_message_received`` call per message."""
         self.log = log
         self._log_node = getattr(log, "node", "controller")
 
@@ -783,9 +786,14 @@ class Channel:
         events = self._log_events
         events.sort()  # (time, sequence number, message): the numbers are unique
         n = bisect.bisect_right(events, (t, math.inf))
-        write = self.log.on_message_received
-        for event in events[:n]:
-            write(event[2])
+        many = getattr(self.log, "write_many", None)
+        if many is not None:
+            if n:
+                many([event[2] for event in events[:n]])
+        else:
+            write = self.log.on_message_received
+            for event in events[:n]:
+                write(event[2])
         del events[:n]
 
     def flush_log(self) -> None:

@@ -196,6 +196,13 @@ class _LogWriter(CanLogWriter):
 
     on_message_received = write  # the channel's listener call, without CanLogWriter's forwarding
 
+    def write_many(self, msgs: list[Any]) -> None:
+        try:
+            CanLogWriter.write_many(self, msgs)
+        except (OSError, BusError):
+            with files.naming(self.path):
+                raise
+
     def stop(self) -> None:
         with files.naming(self.path):
             super().stop()

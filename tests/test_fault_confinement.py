@@ -271,3 +271,48 @@ def test_the_can_log_carries_the_node_s_state_changes(tmp_path, fmu_path, fmt):
         assert all(tec > 127 for _, tec, _, code in drv if code == 1)  # error passive: TEC (or REC) > 127
         frames = sum(1 for _ in can.BLFReader(str(tmp_path / "can.blf")))  # python-can still reads the log
         assert frames > 0
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_a_batch_write_gives_the_file_of_one_write_per_message(tmp_path: Path, suffix: str) -> None:
+    """CanLogWriter.write_many (the channel model's batches) against write() for each message: data frames both
+    ways, error frames with their detail, state changes, in random batches; the files are byte-identical (but
+    ASC's wall-clock date line)."""
+    import random
+
+    from bus.channel import BusStateChange, _error_frame, data_frame
+
+    rng = random.Random(23)
+    msgs: list[can.Message] = []
+    t = 0.0
+    for _ in range(5000):
+        t += rng.choice([0.0, 1e-6, 3.7e-5, 1e-3])
+        kind = rng.random()
+        frame = data_frame(rng.randrange(0x800), bytes(rng.randrange(256) for _ in range(rng.randrange(9))), t,
+                           is_rx=rng.random() < 0.5)
+        if kind < 0.05:
+            msgs.append(_error_frame(t, frame, code=rng.choice([BIT_ERROR, STUFF_ERROR, ACK_ERROR]),
+                                     position=rng.randrange(120), sender="plant", is_rx=frame.is_rx,
+                                     attempt_bits=rng.randrange(20, 140), bitrate=500_000))
+        elif kind < 0.07:
+            msgs.append(BusStateChange(t, "controller", rng.choice(["error_active", "error_passive", "bus_off"]),
+                                       rng.randrange(300), rng.randrange(300)))
+        else:
+            msgs.append(frame)
+    one, many = CanLogWriter(tmp_path / f"one{suffix}"), CanLogWriter(tmp_path / f"many{suffix}")
+    for m in msgs:
+        one.write(m)
+    i = 0
+    while i < len(msgs):
+        n = rng.choice([1, 2, 17, 300, 2048])
+        many.write_many(msgs[i:i + n])
+        i += n
+    one.stop()
+    many.stop()
+    assert (one.frames, one.state_changes) == (many.frames, many.state_changes)
+    a, b = one.path.read_bytes(), many.path.read_bytes()
+    if suffix == ".asc":
+        a, b = a.split(b"\n", 1)[1], b.split(b"\n", 1)[1]
+    assert a == b and len(a) > 50_000
+    with pytest.raises(Exception, match="already closed"):
+        many.write_many(msgs[:1])
