@@ -237,8 +237,9 @@ def _logged_run(path: Path) -> tuple[list[can.Message], Channel, int]:
     written: list[can.Message] = []
     to_controller = 0
     log = CanLogWriter(path)
-    original = log.write
+    original, original_many = log.write, log.write_many
     log.write = lambda m: (written.append(m), original(m))  # type: ignore[method-assign]
+    log.write_many = lambda ms: (written.extend(ms), original_many(ms))  # type: ignore[method-assign]
     cfg = ChannelConfig(jitter_s=10e-6, drop_rate=0.05, bit_error_rate=5e-4, seed=9)
     with LockstepLink(cfg, log=log) as link:
         etx, ftx = EncoderTx(LAYOUT), ForceTx(LAYOUT)
