@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from typing import Any, Callable
 
-from controller.fuzzy import blend16
+from controller.fuzzy import blend16_table, lerp_table
 from controller.errors import ConfigError
 
 LAWS = ("lqr", "ts", "integrated", "ref11")
@@ -29,22 +29,28 @@ def check_choice(field: str, value: object, choices: tuple[str, ...]) -> None:
 Law = Callable[[float, float, float, float], float]
 
 
+def _premises(gains: dict[str, Any], section: str) -> tuple[float, ...]:
+    """The constants of the memberships t1..t4 for the section's bounds: m_p, m_c, l, then per premise z_i its
+    lower and upper bound and 1 / (upper - lower)."""
+    p = gains["plant"]
+    out = [float(p["m_p"]), float(p["m_c"]), float(p["l"])]
+    b = gains[section]["bounds"]
+    for name in ("z1", "z2", "z3", "z4"):
+        lo, hi = map(float, b[name])
+        out += [lo, hi, 1.0 / (hi - lo)]
+    return tuple(out)
+
+
 def _premise_fn(gains: dict[str, Any], section: str) -> Callable[[float, float], tuple[float, float, float, float]]:
     """Return (phi, phi_dot) -> memberships t1..t4 (clipped) for the section's bounds."""
-    p = gains["plant"]
-    m_p, m_c, l = float(p["m_p"]), float(p["m_c"]), float(p["l"])
-    b = gains[section]["bounds"]
-    lo1, hi1 = map(float, b["z1"])
-    lo2, hi2 = map(float, b["z2"])
-    lo3, hi3 = map(float, b["z3"])
-    lo4, hi4 = map(float, b["z4"])
-    r1, r2, r3, r4 = 1.0 / (hi1 - lo1), 1.0 / (hi2 - lo2), 1.0 / (hi3 - lo3), 1.0 / (hi4 - lo4)
+    m_p, m_c, l, lo1, hi1, r1, lo2, hi2, r2, lo3, hi3, r3, lo4, hi4, r4 = _premises(gains, section)
+    sin, cos = math.sin, math.cos
 
     def memberships(phi: float, phi_dot: float) -> tuple[float, float, float, float]:
-        s = math.sin(phi)
+        s = sin(phi)
         z1 = 1.0 / (l * (m_p * s * s + m_c))
         z2 = s / phi if (phi > 1e-9 or phi < -1e-9) else 1.0
-        z3 = math.cos(phi)
+        z3 = cos(phi)
         z4 = phi_dot * s
         z1 = lo1 if z1 < lo1 else (hi1 if z1 > hi1 else z1)
         z2 = lo2 if z2 < lo2 else (hi2 if z2 > hi2 else z2)
@@ -71,22 +77,35 @@ def lqr(gains: dict[str, Any]) -> Law:
 
 def ts(gains: dict[str, Any]) -> Law:
     """u = -sum_m w_m(z) F_m [phi, phi_dot] (the gains are blended first: sum w_m F_m)."""
-    memberships = _premise_fn(gains, "ts")
-    c0, c1 = _columns(gains["ts"]["F"], 2)
-
-    def law(x: float, x_dot: float, phi: float, phi_dot: float) -> float:
-        t1, t2, t3, t4 = memberships(phi, phi_dot)
-        return -(blend16(c0, t1, t2, t3, t4) * phi + blend16(c1, t1, t2, t3, t4) * phi_dot)
-
-    return law
+    return _pdc(gains, with_lqr=False)
 
 
 def integrated(gains: dict[str, Any]) -> Law:
     """Eq. 32: u = u_ts + u_lqr."""
-    u_ts, u_lqr = ts(gains), lqr(gains)
+    return _pdc(gains, with_lqr=True)
+
+
+def _pdc(gains: dict[str, Any], *, with_lqr: bool) -> Law:
+    """ts, or ts + lqr, in one function: the memberships, the two blends and the LQR term written out (the
+    operations of :func:`_premise_fn`, :func:`controller.fuzzy.blend16` and :func:`lqr`, in their order, without
+    the calls: the firmware runs this every tick)."""
+    m_p, m_c, l, lo1, hi1, r1, lo2, hi2, r2, lo3, hi3, r3, lo4, hi4, r4 = _premises(gains, "ts")
+    p0, p1 = (lerp_table(c) for c in _columns(gains["ts"]["F"], 2))
+    k0, k1, k2, k3 = (float(v) for v in gains["lqr"]["K"]) if with_lqr else (0.0,) * 4
+    sin, cos = math.sin, math.cos
 
     def law(x: float, x_dot: float, phi: float, phi_dot: float) -> float:
-        return u_ts(x, x_dot, phi, phi_dot) + u_lqr(x, x_dot, phi, phi_dot)
+        s = sin(phi)
+        z1 = 1.0 / (l * (m_p * s * s + m_c))
+        z2 = s / phi if (phi > 1e-9 or phi < -1e-9) else 1.0
+        z3 = cos(phi)
+        z4 = phi_dot * s
+        t1 = ((lo1 if z1 < lo1 else (hi1 if z1 > hi1 else z1)) - lo1) * r1
+        t2 = ((lo2 if z2 < lo2 else (hi2 if z2 > hi2 else z2)) - lo2) * r2
+        t3 = ((lo3 if z3 < lo3 else (hi3 if z3 > hi3 else z3)) - lo3) * r3
+        t4 = ((lo4 if z4 < lo4 else (hi4 if z4 > hi4 else z4)) - lo4) * r4
+        u = -(blend16_table(p0, t1, t2, t3, t4) * phi + blend16_table(p1, t1, t2, t3, t4) * phi_dot)
+        return u + -(k0 * x + k1 * x_dot + k2 * phi + k3 * phi_dot) if with_lqr else u
 
     return law
 
@@ -94,12 +113,12 @@ def integrated(gains: dict[str, Any]) -> Law:
 def ref11(gains: dict[str, Any]) -> Law:
     """u = -sum_m w_m(z) K_m x with one LQR gain per rule of the 4-state T-S model."""
     memberships = _premise_fn(gains, "ref11")
-    c0, c1, c2, c3 = _columns(gains["ref11"]["F"], 4)
+    c0, c1, c2, c3 = (lerp_table(c) for c in _columns(gains["ref11"]["F"], 4))
 
     def law(x: float, x_dot: float, phi: float, phi_dot: float) -> float:
         t1, t2, t3, t4 = memberships(phi, phi_dot)
-        return -(blend16(c0, t1, t2, t3, t4) * x + blend16(c1, t1, t2, t3, t4) * x_dot
-                 + blend16(c2, t1, t2, t3, t4) * phi + blend16(c3, t1, t2, t3, t4) * phi_dot)
+        return -(blend16_table(c0, t1, t2, t3, t4) * x + blend16_table(c1, t1, t2, t3, t4) * x_dot
+                 + blend16_table(c2, t1, t2, t3, t4) * phi + blend16_table(c3, t1, t2, t3, t4) * phi_dot)
 
     return law
 

@@ -79,3 +79,41 @@ def test_lqr_free_of_observer_matches_linear_response(gains):
         expect = expm((a - b @ k) * t) @ [0.0, 0.0, 1e-3, 0.0]
         assert r["phi"][i] == pytest.approx(expect[2], abs=1e-8)
         assert r["x"][i] == pytest.approx(expect[0], abs=1e-8)
+
+
+def test_written_out_laws_equal_the_composed_ones_to_the_bit(gains):
+    """The laws run the memberships, blend16 and the LQR term written out (with first-level differences
+    precomputed): the result is the composition of the plain functions, bit for bit, on random states
+    (inside and outside the design box, phi near and at 0, non-finite values)."""
+    from controller.laws import _premise_fn
+
+    rng = np.random.default_rng(32)
+    k0, k1, k2, k3 = (float(v) for v in gains["lqr"]["K"])
+    columns = {sec: [tuple(float(r[j]) for r in gains[sec]["F"]) for j in range(n)]
+               for sec, n in (("ts", 2), ("ref11", 4))}
+    mem = {sec: _premise_fn(gains, sec) for sec in columns}
+
+    def reference(name, x, x_dot, phi, phi_dot):
+        u_lqr = -(k0 * x + k1 * x_dot + k2 * phi + k3 * phi_dot)
+        if name == "lqr":
+            return u_lqr
+        sec = "ref11" if name == "ref11" else "ts"
+        t = mem[sec](phi, phi_dot)
+        c = [fuzzy.blend16(col, *t) for col in columns[sec]]
+        if sec == "ref11":
+            return -(c[0] * x + c[1] * x_dot + c[2] * phi + c[3] * phi_dot)
+        u_ts = -(c[0] * phi + c[1] * phi_dot)
+        return u_ts + u_lqr if name == "integrated" else u_ts
+
+    laws = {name: make_law(name, gains) for name in LAWS}
+    states = [tuple(float(v) for v in rng.normal(size=4) * rng.choice([1e-12, 1e-3, 0.1, 1.0, 10.0], size=4))
+              for _ in range(3000)]
+    states += [(0.0, 0.0, 0.0, 0.0), (0.1, 0.0, 1e-9, 2.0), (0.0, 0.1, -1e-9, -3.0), (1.0, -1.0, math.pi, 50.0),
+               (0.0, 0.0, math.nan, 0.0), (math.inf, 0.0, 0.1, 0.0), (0.0, 0.0, 0.2, -math.inf)]
+    for name, law in laws.items():
+        for state in states:
+            got, want = law(*state), reference(name, *state)
+            assert got == want or (math.isnan(got) and math.isnan(want)), (name, state, got, want)
+    for _ in range(200):  # blend16_table against blend16 on random coefficients and weights
+        c, t = rng.normal(size=16) * 10.0 ** rng.integers(-3, 4), rng.uniform(0, 1, size=4)
+        assert fuzzy.blend16_table(fuzzy.lerp_table(c), *t) == fuzzy.blend16(tuple(float(v) for v in c), *t)
