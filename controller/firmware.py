@@ -93,6 +93,16 @@ class Firmware:
         while the measured |phi| and |x| are within it.
     """
 
+    # Slots: more than 30 instance attributes would leave CPython 3.11's shared-key instance dictionary (slower
+    # attribute access in tick() and receive()); __dict__ keeps the object open to extra attributes.
+    __slots__ = ("law", "observer", "period_s", "u_max", "timeout_s", "rearm_frames", "status_period_s",
+                 "observer_init", "trip_phi_rad", "trip_x_m", "arm_phi_rad", "arm_x_m", "cart_velocity", "_clock",
+                 "_law", "_phi_obs", "_x_obs", "_enc_id", "_force_id", "_status_id", "_rx", "_force_tx",
+                 "_status_tx", "state", "phi_meas", "x_meas", "phi_dot_hat", "x_dot_hat", "u_cmd", "crc_errors",
+                 "counter_errors", "length_errors", "timeouts", "tick_overruns", "frames_ok", "frames_rejected",
+                 "nonfinite_faults", "trips", "trip_reason", "t_trip", "arm_refusals", "_t_valid", "_good_run",
+                 "_t_last_tick", "_t_status", "__dict__")
+
     def __init__(self, gains: dict[str, Any], *, law: str = "integrated", observer: str = "hoicd",
                  period_s: float = 1e-3, codec: CodecConfig | None = None, u_max: float = 100.0,
                  timeout_s: float = 0.02, rearm_frames: int = 10, clock: Callable[[], float] | None = None,
