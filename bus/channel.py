@@ -362,6 +362,9 @@ class Channel:
                       config.jitter_s, config.payload_fault_rate, config.bit_error_rate)
         # a frame's fate draws nothing but its bit errors when these are all zero (and no burst is under way)
         self._draws = bool(config.burst_drop_rate or config.drop_rate or config.jitter_s or config.payload_fault_rate)
+        self._jitter_only = bool(config.jitter_s) and not (config.burst_drop_rate or config.drop_rate or
+                                                            config.payload_fault_rate)
+        self._random = self._rng.random
         self._ifs_s = IFS_BITS * self._bit_s
         self._next_time: float | None = None  # next_event_time() until the state changes
         self._journal: list = []  # what a look-ahead changed: (frame, attempts) and (node, heap entry)
@@ -421,7 +424,9 @@ class Channel:
         f = _Frame(msg, sender, t, (can_id << 40) | seq, bits)  # arbitration: lowest ID, then first submitted
         # the frame's fate, drawn in a fixed order
         burst_rate, burst_length, drop_rate, latency, jitter, fault_rate, ber = self._fate
-        if self._draws or self._burst_left:
+        if self._jitter_only:  # the block below for jitter alone: one draw
+            f.delay = latency + self._random() * jitter
+        elif self._draws or self._burst_left:
             rnd = self._rng.random
             if self._burst_left > 0:
                 self._burst_left -= 1
@@ -581,14 +586,17 @@ class Channel:
                 self._runs_until(start, commit)
             f = win.heap[0][1]
             n = f.attempt
-            if f.more and n >= len(f.errors):
-                self._more_errors(f)
-            k = f.errors[n] if n < len(f.errors) else 0
-            wire = f.bits - IFS_BITS
-            ack_slot = wire - 8
+            k = 0
+            if f.errors:  # most frames have no drawn errors
+                if f.more and n >= len(f.errors):
+                    self._more_errors(f)
+                k = f.errors[n] if n < len(f.errors) else 0
             receivers = [o for o in win.others if o.state != BUS_OFF] if self._n_off else win.others
-            if not receivers and (k == 0 or k > ack_slot):
-                k = ack_slot  # nobody acknowledges
+            ack_slot = 0
+            if k or not receivers:
+                ack_slot = f.bits - IFS_BITS - 8  # SOF through the ACK slot
+                if not receivers and (k == 0 or k > ack_slot):
+                    k = ack_slot  # nobody acknowledges
             if k:
                 self._attempt_failed(f, win, receivers, start, k, ack_slot, commit)
                 if not commit:
@@ -695,9 +703,10 @@ class Channel:
                 msg.timestamp, msg.is_rx, msg.data = t_node, True, data
             else:
                 msg = data_frame(f.msg.arbitration_id, data, t_node, is_rx=True)
-            self._seq += 1
-            heapq.heappush(self._deliveries,
-                           (t_node, self._seq, Delivery(msg, f.sender, rx.name, f.t, t_node - f.t), first))
+            d = _new_object(Delivery)  # Delivery(msg, f.sender, rx.name, f.t, t_node - f.t), without the call
+            d.msg, d.sender, d.receiver, d.t_submit, d.latency = msg, f.sender, rx.name, f.t, t_node - f.t
+            self._seq = seq = self._seq + 1
+            heapq.heappush(self._deliveries, (t_node, seq, d, first))
             first = False
 
     def _next_log_seq(self) -> int:
@@ -867,7 +876,8 @@ class _LockstepVirtualBus(VirtualBus):
             self.queue = fast  # type: ignore[assignment]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._check_if_open()
+        if not self._open:
+            self._check_if_open()
         for bus_queue in self.channel:
             if bus_queue is not self.queue:
                 msg.channel = self.channel_id
