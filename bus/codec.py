@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,6 +92,10 @@ def _make_table(poly: int) -> tuple[int, ...]:
 
 
 _CRC8_TABLE = _make_table(0x1D)
+#: Two bytes a step: ``_CRC8_PAIRS[(crc << 8) ^ (a << 8 | b)]`` is ``_CRC8_TABLE[_CRC8_TABLE[crc ^ a] ^ b]``.
+_CRC8_PAIRS = bytes(_CRC8_TABLE[_CRC8_TABLE[i >> 8] ^ (i & 0xFF)] for i in range(1 << 16))
+#: The bytes after the CRC byte of a DLC-``n`` payload as big-endian pairs (a last odd byte is left to the caller).
+_PAIRS = tuple(struct.Struct(">" + "H" * (max(n - 1, 0) // 2)) for n in range(9))
 
 
 def crc8_j1850(data: bytes, init: int = 0xFF, xorout: int = 0xFF) -> int:
@@ -357,6 +362,7 @@ class _Tx:
         # mode NIBBLE sends the low nibble of the data ID's high byte in bits 12..15
         self._nibble = ((msg.data_id >> 8) & 0x0F) << 12 if msg.data_id_mode == E2E_P01_DATAID_NIBBLE else 0
         self._dlc = msg.dlc
+        self._pairs, self._odd = _PAIRS[msg.dlc], msg.dlc > 1 and msg.dlc % 2 == 0  # bytes 1.. in pairs, a last one
         self._f = {name: _Field(s) for name, s in msg.signals.items()}
 
     def reset(self) -> None:
@@ -389,9 +395,12 @@ class _Tx:
         body |= (counter << 8) | self._nibble
         self.counter = counter + 1 if counter < E2E_P01_MAXCOUNTER else 0
         crc = self._start[counter]
-        table = _CRC8_TABLE
-        for b in body.to_bytes(self._dlc, "little")[1:]:
-            crc = table[crc ^ b]
+        raw = body.to_bytes(self._dlc, "little")
+        pairs = _CRC8_PAIRS
+        for w in self._pairs.unpack_from(raw, 1):
+            crc = pairs[(crc << 8) ^ w]
+        if self._odd:
+            crc = _CRC8_TABLE[crc ^ raw[-1]]
         return (body | crc).to_bytes(self._dlc, "little")
 
 
@@ -414,6 +423,7 @@ class P01Receiver:
         self._nibble_mask = 0xF0 if nibble else 0
         self._nibble = ((msg.data_id >> 8) & 0x0F) << 4 if nibble else 0
         self._dlc = msg.dlc
+        self._pairs, self._odd = _PAIRS[msg.dlc], msg.dlc > 1 and msg.dlc % 2 == 0  # bytes 1.. in pairs, a last one
         self._f = {name: _Field(s) for name, s in msg.signals.items()}
         #: Check calls and refused frames, indexed by status (``counts[RX_OK]`` frames with status OK).
         self.counts = [0] * len(RX_STATUS_NAMES)
@@ -464,9 +474,11 @@ class P01Receiver:
         b1 = data[1]
         received = b1 & 0x0F
         crc = self._start[received]
-        table = _CRC8_TABLE
-        for b in data[1:]:
-            crc = table[crc ^ b]
+        pairs = _CRC8_PAIRS
+        for w in self._pairs.unpack_from(data, 1):
+            crc = pairs[(crc << 8) ^ w]
+        if self._odd:
+            crc = _CRC8_TABLE[crc ^ data[-1]]
         if crc != data[0] or (b1 & self._nibble_mask) != self._nibble or received > E2E_P01_MAXCOUNTER:
             status = E2E_P01STATUS_WRONGCRC  # counter 15 is never sent: refused with the CRC failures
         elif self.wait_for_first_data:

@@ -230,3 +230,16 @@ def test_dbc_missing_message_or_signal(tmp_path: Path) -> None:
     garbage.write_text("BO_ this is not a dbc\n")
     with pytest.raises(BusError, match="garbage.dbc"):
         load_database(garbage)
+
+
+def test_crc8_pair_table_is_two_byte_steps() -> None:
+    """The two-bytes-a-step CRC table of the E2E check and protect: every entry against two single-byte steps."""
+    from bus.codec import _CRC8_PAIRS, _CRC8_TABLE
+
+    t = _CRC8_TABLE
+    assert len(_CRC8_PAIRS) == 1 << 16
+    for crc in range(256):
+        for a in range(256):
+            row = t[crc ^ a]
+            for b in (0, 1, 0x55, 0x80, 0xAA, 0xFF, (crc * 7 + a) & 0xFF):
+                assert _CRC8_PAIRS[(crc << 8) ^ (a << 8 | b)] == t[row ^ b]
