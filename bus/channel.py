@@ -365,6 +365,7 @@ class Channel:
         self._jitter_only = bool(config.jitter_s) and not (config.burst_drop_rate or config.drop_rate or
                                                             config.payload_fault_rate)
         self._random = self._rng.random
+        self._latency, self._jitter, self._ber = config.latency_s, config.jitter_s, config.bit_error_rate
         self._ifs_s = IFS_BITS * self._bit_s
         self._next_time: float | None = None  # next_event_time() until the state changes
         self._journal: list = []  # what a look-ahead changed: (frame, attempts) and (node, heap entry)
@@ -423,10 +424,10 @@ class Channel:
             cache[key] = bits
         f = _Frame(msg, sender, t, (can_id << 40) | seq, bits)  # arbitration: lowest ID, then first submitted
         # the frame's fate, drawn in a fixed order
-        burst_rate, burst_length, drop_rate, latency, jitter, fault_rate, ber = self._fate
         if self._jitter_only:  # the block below for jitter alone: one draw
-            f.delay = latency + self._random() * jitter
+            f.delay = self._latency + self._random() * self._jitter
         elif self._draws or self._burst_left:
+            burst_rate, burst_length, drop_rate, latency, jitter, fault_rate, _ = self._fate
             rnd = self._rng.random
             if self._burst_left > 0:
                 self._burst_left -= 1
@@ -440,7 +441,8 @@ class Channel:
             if fault_rate and f.msg.dlc and rnd() < fault_rate:
                 f.fault_bit = self._rng.randrange(8 * f.msg.dlc)
         else:  # a clean channel draws nothing but the bit errors
-            f.delay = latency + 0.0
+            f.delay = self._latency + 0.0
+        ber = self._ber
         if ber:
             rnd = self._rng.random
             p_attempt = self._p_attempt.get(bits)

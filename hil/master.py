@@ -364,6 +364,8 @@ class _Loop:
         next_bar = 0.0
         t = 0.0
         t_deliver = next_delivery(0.0)
+        t_quiet = t_sensor if t_sensor < t_ctrl else t_ctrl
+        promise = t_quiet if t_quiet < t_stop else t_stop  # no frame is sent before this (the next tick, or none)
         try:
             while True:
                 t_watch = io.trip_at
@@ -390,8 +392,7 @@ class _Loop:
                                 on_force(msg.data, t)
                         else:
                             fw_receive(msg.arbitration_id, msg.data, t)
-                    t_quiet = t_sensor if t_sensor < t_ctrl else t_ctrl
-                    t_deliver = next_delivery(t_quiet if t_quiet < t_stop else t_stop)
+                    t_deliver = next_delivery(promise)
                 if t_watch <= t:
                     io.check_watchdog(t)
                 if t_dist <= t:
@@ -414,7 +415,8 @@ class _Loop:
                     k_s += 1
                     t_sensor = k_s * ts
                     t_quiet = t_sensor if t_sensor < t_ctrl else t_ctrl
-                    t_deliver = next_delivery(t_quiet if t_quiet < t_stop else t_stop)
+                    promise = t_quiet if t_quiet < t_stop else t_stop
+                    t_deliver = next_delivery(promise)
                 if t_ctrl <= t:
                     for can_id, data in fw_tick(t):
                         submit(t, data_frame(can_id, data, t), "controller")
@@ -426,7 +428,8 @@ class _Loop:
                     k_c += 1
                     t_ctrl = phase + k_c * tc
                     t_quiet = t_sensor if t_sensor < t_ctrl else t_ctrl
-                    t_deliver = next_delivery(t_quiet if t_quiet < t_stop else t_stop)
+                    promise = t_quiet if t_quiet < t_stop else t_stop
+                    t_deliver = next_delivery(promise)
                     if bar is not None and t >= next_bar:
                         bar.update(t - bar.n)
                         next_bar = t + bar_step
