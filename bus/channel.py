@@ -334,6 +334,15 @@ class Channel:
         Node names; every frame is delivered to every node but its sender (and but nodes that are bus-off).
     """
 
+    # Slots: more than 30 instance attributes would leave CPython 3.11's shared-key instance dictionary (slower
+    # attribute access on every frame); __dict__ keeps the object open to extra attributes.
+    __slots__ = ("config", "nodes", "log", "_log_node", "_rng", "_bit_s", "_node", "_node_list", "_free_at",
+                 "_n_off", "_pending", "_deliveries", "_log_events", "_now", "_quiet", "_seq", "_log_seq",
+                 "_burst_left", "_bits_cache", "_p_attempt", "_fate", "_draws", "_jitter_only", "_random",
+                 "_latency", "_jitter", "_ber", "_ifs_s", "_next_time", "_journal", "frames_sent",
+                 "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions", "busy_time_s",
+                 "latencies", "latency_max_s", "__dict__")
+
     def __init__(self, config: ChannelConfig | None = None, *, log: Any = None,
                  nodes: tuple[str, ...] = NODES) -> None:
         self.config = config = ChannelConfig() if config is None else config
