@@ -137,23 +137,32 @@ class CanLogWriter(can.Listener):
             raise BusError(f"CAN log '{self.path}' is already closed")
         if not self._started:
             self._start()
-        origin, writer = self.origin, self._writer
-        add_frame = writer._add_can_message if self._blf else None
-        for msg in msgs:
-            if msg.timestamp < origin:
-                raise BusError(f"CAN log '{self.path}': frame at t={msg.timestamp!r} s is before the log's "
-                               f"origin {origin!r} s")
-            channel = msg.channel
-            if channel is not None and not isinstance(channel, int):
-                msg.channel = channel = None  # as write() does
-            if isinstance(msg, BusStateChange):
-                self._state_change(msg)
-                continue
-            if add_frame is not None and not msg.is_error_frame and not msg.is_fd:  # _BlfWriter's data frames
-                add_frame(msg)
-            else:
+        origin, writer, blf = self.origin, self._writer, self._blf
+        frames: list[can.Message] = []  # BLF data frames in a row, packed together (_BlfWriter.add_can_messages)
+        try:
+            for msg in msgs:
+                if msg.timestamp < origin:
+                    raise BusError(f"CAN log '{self.path}': frame at t={msg.timestamp!r} s is before the log's "
+                                   f"origin {origin!r} s")
+                channel = msg.channel
+                if channel is not None and not isinstance(channel, int):
+                    msg.channel = None  # as write() does
+                if blf and not msg.is_error_frame and not msg.is_fd and not isinstance(msg, BusStateChange):
+                    frames.append(msg)
+                    continue
+                if frames:
+                    writer.add_can_messages(frames)
+                    self.frames += len(frames)
+                    frames = []
+                if isinstance(msg, BusStateChange):
+                    self._state_change(msg)
+                    continue
                 writer.on_message_received(msg)
-            self.frames += 1
+                self.frames += 1
+        finally:  # the frames before a refused one are written, as write() would have
+            if frames:
+                writer.add_can_messages(frames)
+                self.frames += len(frames)
 
     def _state_change(self, msg: BusStateChange) -> None:
         """A node's fault-confinement state in the log: BLF CAN_DRIVER_ERROR (TEC, REC and the state as the error
@@ -248,6 +257,28 @@ class _BlfWriter(can.BLFWriter):
         code = STATE_NAMES.index(msg.state)
         body = _CAN_DRIVER_ERROR.pack(self.channel, min(msg.tec, 255), min(msg.rec, 255), code)
         self._add_object(BLF_CAN_DRIVER_ERROR, body, msg.timestamp)
+
+    def add_can_messages(self, msgs: list[can.Message]) -> None:
+        """:meth:`_add_can_message` for each of ``msgs`` (classical data or remote frames, channel ``None`` or an
+        int), in order, with the writer's members read once: the same objects, containers and header."""
+        start = self.start_timestamp
+        if start is None:
+            start = self.start_timestamp = int(msgs[0].timestamp * 1000) / 1000
+        pack, size, limit, own = _BLF_CAN_MESSAGE.pack, _BLF_CAN_MESSAGE.size, self.max_container_size, self.channel
+        for msg in msgs:
+            ns = int((msg.timestamp - start) * 1e9)
+            flags = _BLF_REMOTE_FLAG if msg.is_remote_frame else 0
+            if not msg.is_rx:
+                flags |= _BLF_DIR
+            self._buffer.append(pack(  # _flush() replaces the buffer list: looked up each time
+                b"LOBJ", _BLF_OBJ_HEADER_SIZE, 1, size, _BLF_CAN_MESSAGE_TYPE, _BLF_TIME_ONE_NANS, 0, 0,
+                ns if ns > 0 else 0, own if msg.channel is None else msg.channel + 1, flags, msg.dlc,
+                msg.arbitration_id | (_BLF_CAN_MSG_EXT if msg.is_extended_id else 0), bytes(msg.data)))
+            self._buffer_size += size
+            if self._buffer_size >= limit:
+                self._flush()
+        self.stop_timestamp = msgs[-1].timestamp
+        self.object_count += len(msgs)
 
     def _add_can_message(self, msg: can.Message) -> None:
         """A classical data or remote frame as python-can's ``on_message_received`` and ``_add_object`` write it
