@@ -634,8 +634,8 @@ class Channel:
             if commit:
                 self.busy_time_s += on_bus
                 if self.log is not None and win.name == self._log_node:
-                    self._log_events.append((eof, self._next_log_seq(),
-                                             data_frame(f.msg.arbitration_id, f.msg.data, eof)))
+                    self._log_seq = seq = self._log_seq + 1  # _next_log_seq(), inline
+                    self._log_events.append((eof, seq, data_frame(f.msg.arbitration_id, f.msg.data, eof)))
             if f.dropped:
                 if commit:
                     self.frames_dropped += 1
@@ -791,10 +791,11 @@ class Channel:
         return out
 
     def _write_log(self, t: float, out: list[Delivery]) -> None:
-        events = self._log_events
+        events, node = self._log_events, self._log_node
         for d in out:
-            if d.receiver == self._log_node:
-                events.append((d.msg.timestamp, self._next_log_seq(), d.msg))
+            if d.receiver == node:
+                self._log_seq = seq = self._log_seq + 1  # _next_log_seq(), inline
+                events.append((d.msg.timestamp, seq, d.msg))
         if len(events) >= LOG_BATCH:
             self._flush_log(t)
 
