@@ -11,8 +11,6 @@ very end of the CRC also get a stuff bit.
 """
 from __future__ import annotations
 
-import array
-import struct
 from collections.abc import Iterable
 
 from bus.errors import BusError
@@ -75,39 +73,10 @@ def _stuff_table(width: int = 8) -> tuple[int, ...]:
 
 
 _STUFF_TABLE = _stuff_table()
+#: The same automaton for an accumulator ``stuffs << 12 | state << 8``: ``acc += _STUFF_STEP[acc & 0xF00 | byte]``
+#: adds the byte's stuff bits and moves to its new state (one table step and one addition a byte).
+_STUFF_STEP = tuple(((e >> 4) << 12) + (((e & 0xF) - (i >> 8)) << 8) for i, e in enumerate(_STUFF_TABLE))
 _STUFF_TABLE_7 = _stuff_table(7)  # the CRC's 15 bits are fed as 8 + 7
-
-
-def _word_tables() -> tuple[array.array, array.array, array.array]:
-    """The byte tables composed for 16 data bits at a time (MSB first), built with numpy from them:
-
-    * ``crc[(r << 1) ^ w]``: the CRC register after the word ``w`` from register ``r`` (the register's 15 bits
-      enter with the word's first 15, so one index covers both);
-    * ``step[acc & 0xF0000 | w]`` for an accumulator ``stuffs << 20 | state << 16``: ``acc += step[...]`` adds
-      the word's stuff bits and moves to its new state (one table step and one addition a word);
-    * ``step8[acc >> 8 & 0xF00 | b]``: a last single byte in that accumulator.
-    """
-    import numpy as np
-
-    t8 = np.array(_CRC15_TABLE, dtype=np.int64)
-    hi, lo = np.divmod(np.arange(1 << 16, dtype=np.int64), 256)
-    r1 = t8[hi]  # from a zero register
-    crc = ((r1 << 8) & 0x7FFF) ^ t8[(r1 >> 7) ^ lo]
-    table = np.array(_STUFF_TABLE, dtype=np.int64)
-    state = np.arange(10, dtype=np.int64)[:, None]
-    e1 = table[state << 8 | hi[None, :]]
-    e2 = table[(e1 & 0xF) << 8 | lo[None, :]]
-    step = ((((e1 >> 4) + (e2 >> 4)) << 20) + (((e2 & 0xF) - state) << 16)).ravel()
-    b = np.arange(256, dtype=np.int64)[None, :]
-    e = table[state << 8 | b]
-    step8 = (((e >> 4) << 20) + (((e & 0xF) - state) << 16)).ravel()
-    return (array.array("H", crc.astype(np.uint16).tobytes()), array.array("i", step.astype(np.int32).tobytes()),
-            array.array("i", step8.astype(np.int32).tobytes()))
-
-
-_CRC15_WORD, _STUFF_WORD, _STUFF_WORD_BYTE = _word_tables()
-#: data length -> the payload as big-endian 16-bit words (and a last byte when the length is odd)
-_WORDS = tuple(struct.Struct(">" + "H" * (n // 2)) for n in range(9))
 #: (can_id << 4 | dlc) -> (CRC register, stuffing state, stuff bits) after SOF, ID, RTR, IDE, r0 and DLC.
 _HEADERS: dict[int, tuple[int, int, int]] = {}
 
@@ -137,23 +106,18 @@ def stuff_bit_count(can_id: int, data: bytes) -> int:
 
 def _stuff_bits(can_id: int, data: bytes) -> int:
     """:func:`stuff_bit_count` without the argument checks: the header's CRC register and stuffing state come
-    from a table per (ID, DLC); then each 16 data bits cost one CRC and one stuffing table step (a last odd byte
-    one of each at 8 bits), and the CRC's 15 bits two stuffing steps."""
-    n = len(data)
-    header = _HEADERS.get(can_id << 4 | n)
-    crc, state, stuffs = header if header is not None else _header(can_id, n)
-    crc_word, step = _CRC15_WORD, _STUFF_WORD
-    acc = stuffs << 20 | state << 16
-    for w in _WORDS[n].unpack_from(data):
-        crc = crc_word[(crc << 1) ^ w]
-        acc += step[acc & 0xF0000 | w]
-    if n & 1:
-        b = data[-1]
-        crc = ((crc << 8) & 0x7FFF) ^ _CRC15_TABLE[(crc >> 7) ^ b]
-        acc += _STUFF_WORD_BYTE[acc >> 8 & 0xF00 | b]
-    entry = _STUFF_TABLE[acc >> 8 & 0xF00 | crc >> 7]
+    from a table per (ID, DLC); then each data byte costs one CRC and one stuffing table step, and the CRC's 15
+    bits two stuffing steps."""
+    header = _HEADERS.get(can_id << 4 | len(data))
+    crc, state, stuffs = header if header is not None else _header(can_id, len(data))
+    crc_table, step = _CRC15_TABLE, _STUFF_STEP
+    acc = stuffs << 12 | state << 8
+    for b in data:
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[(crc >> 7) ^ b]  # crc >> 7 and b are bytes
+        acc += step[acc & 0xF00 | b]
+    entry = _STUFF_TABLE[acc & 0xF00 | crc >> 7]
     entry = _STUFF_TABLE_7[(entry & 0xF) << 7 | (crc & 0x7F)] + (entry & 0xF0)
-    return (acc >> 20) + (entry >> 4)
+    return (acc >> 12) + (entry >> 4)
 
 
 def frame_bits(can_id: int, data: bytes, *, ifs: bool = True) -> int:

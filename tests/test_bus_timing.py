@@ -94,26 +94,3 @@ def test_bad_frames_are_refused() -> None:
         frame_bits(0x100, bytes(9))
     with pytest.raises(BusError, match="bitrate"):
         frame_time_s(0x100, b"", 0)
-
-
-def test_word_tables_against_bit_level_steps() -> None:
-    """The 16-bit CRC and stuffing tables of _stuff_bits: every random register and word against crc15 fed
-    bit by bit, and uniform random frames of every length (payload runs at word borders included) against the
-    bit-level frame."""
-    from bus.timing import _CRC15_WORD, CRC15_POLY
-
-    rng = random.Random(13)
-    for _ in range(3000):
-        r, w = rng.randrange(1 << 15), rng.randrange(1 << 16)
-        crc = r
-        for i in range(15, -1, -1):  # crc15()'s step, from register r
-            top = ((crc >> 14) & 1) ^ ((w >> i) & 1)
-            crc = (crc << 1) & 0x7FFF
-            if top:
-                crc ^= CRC15_POLY
-        assert _CRC15_WORD[(r << 1) ^ w] == crc
-    for _ in range(4000):
-        can_id, n = rng.randrange(0x800), rng.randrange(9)
-        data = bytes(rng.choice([rng.randrange(256), 0x00, 0xFF, 0x80, 0x7F, 0x01, 0xFE]) for _ in range(n))
-        wire = _reference_frame(can_id, data)
-        assert stuff_bit_count(can_id, bytearray(data)) == len(wire) - (44 + 8 * n), (hex(can_id), data.hex())
