@@ -93,44 +93,14 @@ def weights(t: Sequence[float]) -> np.ndarray:
 
 def blend16(c: Sequence[float], t1: float, t2: float, t3: float, t4: float) -> float:
     """sum_m w_m c_m by nested linear interpolation (15 lerps, plain floats, no lists)."""
-    k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15 = c  # one unpack, not 24 lookups
-    a0 = k0 + t1 * (k1 - k0)
-    a1 = k2 + t1 * (k3 - k2)
-    a2 = k4 + t1 * (k5 - k4)
-    a3 = k6 + t1 * (k7 - k6)
-    a4 = k8 + t1 * (k9 - k8)
-    a5 = k10 + t1 * (k11 - k10)
-    a6 = k12 + t1 * (k13 - k12)
-    a7 = k14 + t1 * (k15 - k14)
-    b0 = a0 + t2 * (a1 - a0)
-    b1 = a2 + t2 * (a3 - a2)
-    b2 = a4 + t2 * (a5 - a4)
-    b3 = a6 + t2 * (a7 - a6)
-    c0 = b0 + t3 * (b1 - b0)
-    c1 = b2 + t3 * (b3 - b2)
-    return c0 + t4 * (c1 - c0)
-
-
-def lerp_table(c: Sequence[float]) -> tuple[float, ...]:
-    """The 16 coefficients as :func:`blend16_table` takes them: each first-level pair as its first value and the
-    difference to the second, ``(c0, c1 - c0, c2, c3 - c2, ...)``, computed once instead of every call."""
-    if len(c) != N_RULES:
-        raise ValueError(f"blend16 takes {N_RULES} coefficients, got {len(c)}")
-    return tuple(v for i in range(0, N_RULES, 2) for v in (float(c[i]), float(c[i + 1]) - float(c[i])))
-
-
-def blend16_table(p: Sequence[float], t1: float, t2: float, t3: float, t4: float) -> float:
-    """:func:`blend16` of the coefficients whose :func:`lerp_table` is ``p``: the same operations on the same
-    doubles (the first-level differences come precomputed), so the same result to the bit."""
-    k0, d0, k2, d1, k4, d2, k6, d3, k8, d4, k10, d5, k12, d6, k14, d7 = p
-    a0 = k0 + t1 * d0
-    a1 = k2 + t1 * d1
-    a2 = k4 + t1 * d2
-    a3 = k6 + t1 * d3
-    a4 = k8 + t1 * d4
-    a5 = k10 + t1 * d5
-    a6 = k12 + t1 * d6
-    a7 = k14 + t1 * d7
+    a0 = c[0] + t1 * (c[1] - c[0])
+    a1 = c[2] + t1 * (c[3] - c[2])
+    a2 = c[4] + t1 * (c[5] - c[4])
+    a3 = c[6] + t1 * (c[7] - c[6])
+    a4 = c[8] + t1 * (c[9] - c[8])
+    a5 = c[10] + t1 * (c[11] - c[10])
+    a6 = c[12] + t1 * (c[13] - c[12])
+    a7 = c[14] + t1 * (c[15] - c[14])
     b0 = a0 + t2 * (a1 - a0)
     b1 = a2 + t2 * (a3 - a2)
     b2 = a4 + t2 * (a5 - a4)

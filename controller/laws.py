@@ -11,9 +11,9 @@ only floats and math (no numpy, no lists) so that the firmware can call them eve
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
-from controller.fuzzy import blend16_table, lerp_table
+from controller.fuzzy import N_RULES
 from controller.errors import ConfigError
 
 LAWS = ("lqr", "ts", "integrated", "ref11")
@@ -27,6 +27,35 @@ def check_choice(field: str, value: object, choices: tuple[str, ...]) -> None:
         raise ConfigError(f"{field} must be one of {', '.join(choices)}, got {value!r}")
 
 Law = Callable[[float, float, float, float], float]
+
+
+def lerp_table(c: Sequence[float]) -> tuple[float, ...]:
+    """The 16 coefficients as :func:`blend16_table` takes them: each first-level pair as its first value and the
+    difference to the second, ``(c0, c1 - c0, c2, c3 - c2, ...)``, computed once instead of every call."""
+    if len(c) != N_RULES:
+        raise ValueError(f"blend16 takes {N_RULES} coefficients, got {len(c)}")
+    return tuple(v for i in range(0, N_RULES, 2) for v in (float(c[i]), float(c[i + 1]) - float(c[i])))
+
+
+def blend16_table(p: Sequence[float], t1: float, t2: float, t3: float, t4: float) -> float:
+    """:func:`controller.fuzzy.blend16` of the coefficients whose :func:`lerp_table` is ``p``: the same operations
+    on the same doubles (the first-level differences come precomputed), so the same result to the bit."""
+    k0, d0, k2, d1, k4, d2, k6, d3, k8, d4, k10, d5, k12, d6, k14, d7 = p
+    a0 = k0 + t1 * d0
+    a1 = k2 + t1 * d1
+    a2 = k4 + t1 * d2
+    a3 = k6 + t1 * d3
+    a4 = k8 + t1 * d4
+    a5 = k10 + t1 * d5
+    a6 = k12 + t1 * d6
+    a7 = k14 + t1 * d7
+    b0 = a0 + t2 * (a1 - a0)
+    b1 = a2 + t2 * (a3 - a2)
+    b2 = a4 + t2 * (a5 - a4)
+    b3 = a6 + t2 * (a7 - a6)
+    c0 = b0 + t3 * (b1 - b0)
+    c1 = b2 + t3 * (b3 - b2)
+    return c0 + t4 * (c1 - c0)
 
 
 def _premises(gains: dict[str, Any], section: str) -> tuple[float, ...]:

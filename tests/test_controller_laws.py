@@ -85,7 +85,7 @@ def test_written_out_laws_equal_the_composed_ones_to_the_bit(gains):
     """The laws run the memberships, blend16 and the LQR term written out (with first-level differences
     precomputed): the result is the composition of the plain functions, bit for bit, on random states
     (inside and outside the design box, phi near and at 0, non-finite values)."""
-    from controller.laws import _premise_fn
+    from controller.laws import _premise_fn, blend16_table, lerp_table
 
     rng = np.random.default_rng(32)
     k0, k1, k2, k3 = (float(v) for v in gains["lqr"]["K"])
@@ -116,4 +116,4 @@ def test_written_out_laws_equal_the_composed_ones_to_the_bit(gains):
             assert got == want or (math.isnan(got) and math.isnan(want)), (name, state, got, want)
     for _ in range(200):  # blend16_table against blend16 on random coefficients and weights
         c, t = rng.normal(size=16) * 10.0 ** rng.integers(-3, 4), rng.uniform(0, 1, size=4)
-        assert fuzzy.blend16_table(fuzzy.lerp_table(c), *t) == fuzzy.blend16(tuple(float(v) for v in c), *t)
+        assert blend16_table(lerp_table(c), *t) == fuzzy.blend16(tuple(float(v) for v in c), *t)
