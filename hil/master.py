@@ -22,7 +22,6 @@ import numpy as np
 from hil import rt, signals
 from hil.recorder import RunBuffers
 from hil.scenario import Scenario
-from hil.writer import OffLoopWriter
 
 INF = math.inf
 LATE_MISS_S = 0.5e-3  # a real-time tick later than this is a deadline miss
@@ -97,47 +96,50 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
 
     setup0 = time.perf_counter()
     rig = Rig(scenario, fmu_path=fmu_path, plant=plant)  # all that can refuse the scenario, before any file exists
-    log = offloop = None
+    log = None
     realtime = scenario["run.mode"] == "realtime"
     try:
-        if out_dir is not None:
-            out_dir = Path(out_dir)
-            out_dir.mkdir(parents=True, exist_ok=True)
-            scenario.save(out_dir / "scenario.toml", header=toml_header(rig.provenance))
-            if record:
-                log = outputs.open_can_log(scenario, out_dir)
-                if log is not None:  # lockstep needs no time shift: the channel writes straight to the file
-                    offloop = OffLoopWriter(log, **rt.writer_placement(  # real time: written off the loop
-                        rt.pick_cpu(scenario["run.cpu"]), scenario["run.rt_priority"])) if realtime else None
-                    rig.link.attach_log(offloop or log.writer)
+        # a signal while the files are opened (the real-time CAN log's writer process takes a second to start)
+        # is held: the run then ends before its loop, with every file written
+        with signals.deferred() as early:
+            if out_dir is not None:
+                out_dir = Path(out_dir)
+                out_dir.mkdir(parents=True, exist_ok=True)
+                scenario.save(out_dir / "scenario.toml", header=toml_header(rig.provenance))
+                if record:  # real time: written by a writer process, off the loop (hil.writer)
+                    log = outputs.open_can_log(scenario, out_dir, realtime=realtime,
+                                               cpus=rt.writer_cpus(rt.pick_cpu(scenario["run.cpu"])))
+                    if log is not None:
+                        rig.link.attach_log(log)
     except BaseException:
         with signals.deferred():
-            _close(rig, log, offloop=offloop)
+            _close(rig, log)
         raise
     buffers = RunBuffers()
     loop = _Loop(rig, buffers, log, progress=progress)
-    interrupted = False
+    interrupted = bool(early)
     rt_report: dict[str, Any] = {}
     wall0 = time.perf_counter()
     try:
-        with _collector_paused(), _realtime_section(scenario) as rt_report:
-            loop.run()
+        if not interrupted:
+            with _collector_paused(), _realtime_section(scenario) as rt_report:
+                loop.run()
     except KeyboardInterrupt:  # SIGINT, SIGTERM or SIGHUP (hil.signals): finish the files
         interrupted = True
     except BaseException:
         with signals.deferred():
-            _close(rig, log, offloop=offloop)
+            _close(rig, log)
         raise
     with signals.deferred() as late:  # further signals while the files are finished are only remembered
         wall = time.perf_counter() - wall0
-        rig_stats = _close(rig, log, loop, offloop)
+        rig_stats = _close(rig, log, loop)
         buffers.can_error_history = rig_stats.get("can_error_history")
         arrays = buffers.arrays()
         metrics = outputs.compute_metrics(scenario, arrays, rig_stats, wall_time_s=wall, interrupted=interrupted)
         metrics["setup_time_s"] = wall0 - setup0
         metrics["provenance"] = rig.provenance
         if realtime:
-            metrics.update(_realtime_metrics(loop.actuation, rt_report, offloop))
+            metrics.update(_realtime_metrics(loop.actuation, rt_report, log))
         files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record) \
             if out_dir is not None else []
     interrupted = interrupted or bool(late)
@@ -147,15 +149,13 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
                      inputs=inputs)
 
 
-def _close(rig: Rig, log: Any, loop: "_Loop | None" = None, offloop: Any = None) -> dict[str, Any]:
-    """Close the CAN log (its last frames flushed, the off-loop writer drained) and the rig; the loop's counters,
-    taken before closing."""
+def _close(rig: Rig, log: Any, loop: "_Loop | None" = None) -> dict[str, Any]:
+    """Close the CAN log (its last frames flushed; in real time, the writer process finishing the file) and the
+    rig; the loop's counters, taken before closing."""
     try:
         if log is not None:
             try:
                 rig.link.flush_log()
-                if offloop is not None:
-                    offloop.stop()
             finally:
                 log.stop()
     finally:
@@ -243,10 +243,8 @@ class _Loop:
             origin = time.time()  # real-time logs carry wall-clock timestamps, the run starting at the origin
             if polls:
                 link.set_origin(origin)  # frames received on a real bus become events at their own timestamps
-            if self.log is not None:
-                self.log.writer.set_origin(origin)
-                if not polls:
-                    self.log.offset = origin  # the channel model stamps simulation time; a real bus its own
+            if self.log is not None:  # the channel model stamps simulation time, shifted to the origin; a real bus
+                self.log.start(origin, shift=not polls)  # stamps its own Unix times
         next_bar = 0.0
         while True:
             t_quiet = t_sensor if t_sensor < t_ctrl else t_ctrl  # frames are sent at sensor and controller ticks only
@@ -464,15 +462,15 @@ def _realtime_section(sc: Scenario) -> Any:
     return rt.realtime_section(rt.pick_cpu(sc["run.cpu"]), sc["run.rt_priority"])
 
 
-def _realtime_metrics(actuation: list[float], report: dict[str, Any], offloop: Any) -> dict[str, Any]:
+def _realtime_metrics(actuation: list[float], report: dict[str, Any], log: Any) -> dict[str, Any]:
     """metrics.json keys of a real-time run: actuation delay, the scheduling used, CAN log frames lost."""
     a = np.asarray(actuation, dtype=float)
     pct = {"actuation_delay_p50_s": float(np.percentile(a, 50)), "actuation_delay_p99_s": float(np.percentile(a, 99)),
            "actuation_delay_max_s": float(a.max())} if a.size else {
         "actuation_delay_p50_s": None, "actuation_delay_p99_s": None, "actuation_delay_max_s": None}
-    if offloop is not None:
-        report = {**report, "writer": offloop.setup}
-    return {**pct, "realtime_setup": report, "log_overflows": offloop.overflows if offloop is not None else 0}
+    if log is not None:
+        report = {**report, "writer": log.setup}
+    return {**pct, "realtime_setup": report, "log_overflows": log.overflows if log is not None else 0}
 
 
 @contextlib.contextmanager

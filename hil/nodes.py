@@ -37,7 +37,7 @@ from hil.errors import ConfigError, HilError
 from hil.recorder import ROW_COLUMNS, RunBuffers
 from hil.scenario import Scenario
 from hil.wiring import codec_config, make_firmware, make_ioboard, plant_params_and_start
-from hil.writer import OffLoopWriter
+from hil.writer import LogWriterProcess
 from plant_fmu.build import build_fmu
 from plant_fmu.wrapper import FmuPlant
 
@@ -88,23 +88,18 @@ class _Node:
                  stop: threading.Event | None, own_ids: set[int]) -> None:
         self.side, self.sc, self.bus, self.stop, self.own_ids = side, sc, bus, stop, own_ids
         self.out_dir = None if out_dir is None else Path(out_dir)
-        self.log: OffLoopWriter | None = None
-        self._file_log: Any = None
-        if self.out_dir is not None:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            sc.save(self.out_dir / "scenario.toml")
-            fmt = sc["bus.log_format"]
-            if fmt != "none":
-                from bus.canlog import CanLogWriter
-
-                self._file_log = CanLogWriter(self.out_dir / f"can.{fmt}", node=side)
+        self.log: LogWriterProcess | None = None
         self.rows: list[tuple[float, ...]] = []
         self.lateness: list[float] = []
         self.sent = self.received = 0
         self.epoch0 = self.perf0 = math.nan
         self.cpu = rt.pick_cpu(sc["run.cpu"], side)
-        if self._file_log is not None:  # started before the real-time section, placed beside the loop
-            self.log = OffLoopWriter(self._file_log, **rt.writer_placement(self.cpu, sc["run.rt_priority"]))
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            sc.save(self.out_dir / "scenario.toml")
+            fmt = sc["bus.log_format"]
+            if fmt != "none":  # written by a process beside the loop's CPU, started before the real-time section
+                self.log = LogWriterProcess(self.out_dir / f"can.{fmt}", node=side, cpus=rt.writer_cpus(self.cpu))
 
     def start_clock(self) -> None:
         """Start the node clock, in the real-time section (its set-up takes a while); frames queued before
@@ -113,8 +108,8 @@ class _Node:
         while self.bus.recv(0) is not None:
             pass
         self.perf0 = time.perf_counter()
-        if self._file_log is not None:
-            self._file_log.set_origin(self.epoch0)  # before the first frame is queued
+        if self.log is not None:
+            self.log.start(self.epoch0, shift=False)  # before the first frame is queued
 
     def send(self, can_id: int, data: bytes) -> None:
         msg = data_frame(can_id, data, 0.0)
@@ -145,15 +140,10 @@ class _Node:
                        f"{where} (is the other side running on the same bus?)")
 
     def close_log(self) -> int:
-        """Stop the log writer and close the file; returns the frames the full buffer could not take."""
+        """Stop the log writer and close the file; returns the frames the full pipe could not take."""
         if self.log is None:
-            if self._file_log is not None:
-                self._file_log.stop()
             return 0
-        try:
-            self.log.stop()
-        finally:
-            self._file_log.stop()
+        self.log.stop()
         return self.log.overflows
 
     def finish(self, metrics: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[Path]:

@@ -24,6 +24,7 @@ from hil import files
 from hil.errors import ConfigError, OutputError
 from hil.recorder import RunBuffers, write_metrics, write_rerun, write_trace
 from hil.scenario import Scenario
+from hil.writer import LogWriterProcess
 
 FELL_RAD = math.pi / 2        # the pendulum has fallen past horizontal
 LOCK_FILE = ".cartpole-hil.lock"
@@ -201,32 +202,22 @@ class _LogWriter(CanLogWriter):
             super().stop()
 
 
-class _TimedLog:
-    """The CAN log of a run: simulation-time timestamps, shifted by ``offset`` (the epoch) in real time."""
+def open_can_log(sc: Scenario, out_dir: Path, *, realtime: bool = False, cpus: set[int] | None = None) -> Any:
+    """The run's CAN log (the controller's view of the bus, bus.canlog), None for ``bus.log_format = none``.
 
-    node = "controller"  # the log is the controller's view of the bus (bus.canlog)
-
-    def __init__(self, writer: Any) -> None:
-        self.writer = writer
-        self.offset = 0.0
-
-    def on_message_received(self, msg: Any) -> None:
-        if self.offset:
-            msg.timestamp += self.offset
-        self.writer.on_message_received(msg)
-
-    def stop(self) -> None:
-        self.writer.stop()
-
-
-def open_can_log(sc: Scenario, out_dir: Path) -> Any:
+    Lockstep: a writer the channel writes to directly, in simulation time. Real time: a
+    :class:`hil.writer.LogWriterProcess` on ``cpus`` (None: anywhere), whose ``start`` sets the origin once the
+    run's clock starts.
+    """
     fmt = sc["bus.log_format"]
     if fmt == "none":
         return None
     path = Path(out_dir) / f"can.{fmt}"
     files.create_new(path)  # refused if anything, a link included, has the name
+    if realtime:
+        return LogWriterProcess(path, cpus=cpus)
     with files.naming(path, "cannot create"):
-        return _TimedLog(_LogWriter(path))
+        return _LogWriter(path)
 
 
 def response_metrics(t: np.ndarray, x: np.ndarray, phi: np.ndarray, interrupted: bool) -> dict[str, Any]:

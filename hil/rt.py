@@ -2,8 +2,9 @@
 SCHED_FIFO where the system permits them (and a report of what it refused).
 
 The cyclic garbage collector pauses for milliseconds over the imported libraries' objects: it is frozen and
-disabled (the loop's own garbage is freed by reference counting). A writer thread holding the GIL when the loop
-wakes would keep it for the interpreter's switch interval (5 ms by default): the interval is cut to 50 us.
+disabled (the loop's own garbage is freed by reference counting). Another thread holding the GIL when the loop
+wakes (a progress bar's monitor, a library's) would keep it for the interpreter's switch interval (5 ms by
+default): the interval is cut to 50 us.
 """
 from __future__ import annotations
 
@@ -29,12 +30,13 @@ def pick_cpu(setting: int, side: str = "run") -> int | None:
     return allowed[-1]
 
 
-def writer_placement(loop_cpu: int | None, priority: int) -> dict[str, Any]:
-    """Scheduling of a writer thread beside a loop on ``loop_cpu`` at ``priority`` (hil.writer): just below
-    the loop, on the other CPUs (all of them on a single-CPU machine)."""
-    allowed = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set()
-    others = allowed - {loop_cpu}
-    return {"priority": priority - 1 if priority > 1 else 0, "cpus": others or None}
+def writer_cpus(loop_cpu: int | None) -> set[int] | None:
+    """The CPUs of a writer process beside a loop on ``loop_cpu`` (hil.writer): the others (None, anywhere, on a
+    single-CPU machine or where affinity is not supported)."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    others = set(os.sched_getaffinity(0)) - {loop_cpu}
+    return others or None
 
 
 @contextlib.contextmanager
@@ -42,7 +44,7 @@ def realtime_section(cpu: int | None, priority: int) -> Iterator[dict[str, Any]]
     """Run the body as a real-time loop; yields the report (``cpu``, ``scheduler``, refusals) for metrics.json.
 
     Everything is restored on exit. Affinity and the scheduling policy apply to the calling thread only
-    (Linux): threads started before, such as the writer thread, keep normal scheduling on every CPU.
+    (Linux); the CAN log's writer process (hil.writer) keeps normal scheduling on the other CPUs.
     """
     report: dict[str, Any] = {"gc": "frozen and disabled", "switch_interval_s": SWITCH_INTERVAL_S}
     gc_was_enabled = gc.isenabled()
@@ -90,4 +92,4 @@ def refusals(report: dict[str, Any]) -> list[str]:
     """What the system refused, as lines for the summary."""
     writer = report.get("writer", {})
     return [report[k] for k in ("cpu_refused", "scheduler_refused") if k in report] + [
-        writer[k] for k in ("cpus_refused", "scheduler_refused") if k in writer]
+        writer[k] for k in ("cpus_refused", "pipe_refused") if k in writer]

@@ -21,8 +21,7 @@ from hil.master import run_scenario
 from hil.recorder import read_trace
 from hil.scenario import load_scenario
 
-RUN_ARGS = ["run", "--quiet", "--set", "run.mode=realtime", "--set", "run.duration_s=60",
-            "--set", "run.progress=false"]
+RUN_ARGS = ["run", "--set", "run.mode=realtime", "--set", "run.duration_s=60", "--set", "run.progress=true"]
 
 
 def _cli(*args: str, **kw) -> subprocess.CompletedProcess:
@@ -53,9 +52,12 @@ def _start_and_signal(out: Path, signals: list[tuple[float, int]], extra: tuple[
     """Start a real-time run into `out`, wait until its loop goes, then send each (delay, signal) in turn."""
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", *RUN_ARGS, "--out", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 90
-    while not (out / "can.blf").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.02)
+    seen = ""
+    while "%|" not in seen:  # the progress bar is drawn when the loop starts
+        c = proc.stderr.read(1)
+        if not c:
+            break
+        seen += c
     time.sleep(0.5)  # into the loop
     for delay, sig in signals:
         time.sleep(delay)
@@ -73,6 +75,26 @@ def test_sigterm_and_sighup_finish_the_files_like_sigint(fmu_path, tmp_path, sig
     assert "Traceback" not in stderr
     metrics = assert_complete_run(out)
     assert metrics["interrupted"] is True and 0.1 < metrics["sim_time_s"] < 60.0
+
+
+def test_a_signal_while_the_files_open_ends_the_run_before_its_loop_with_every_file(fmu_path, tmp_path):
+    """SIGTERM while the CAN log's writer process starts (between the log's creation and the loop): the run ends
+    at t = 0 as interrupted, with metrics.json and a valid, empty CAN log."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", *RUN_ARGS, "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 90
+    while not (out / "can.blf").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGTERM)  # the writer process takes about a second to be ready
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr
+    assert "Traceback" not in stderr and "%|" not in stderr  # the loop never started
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interrupted"] is True and metrics["sim_time_s"] == 0.0 and metrics["controller_ticks"] == 0
+    with can.BLFReader(str(out / "can.blf")) as reader:
+        assert reader.object_count == 0 and list(reader) == []
+    assert read_trace(out / "trace.csv")["t"].size == 0
 
 
 @pytest.mark.slow

@@ -43,7 +43,8 @@ def fine_switching():
 @pytest.mark.slow  # 3 s in real time, plus start-up
 def test_split_nodes_wait_for_each_other_and_stabilise(fmu_path, tmp_path, fine_switching):
     """The plant starts first and holds its initial state until the controller's first command; the
-    controller (started 0.3 s later) then catches the pendulum. Both write a run folder."""
+    controller (started 0.3 s after the plant's first frame) then catches the pendulum. Both write a run
+    folder."""
     sc = load_scenario(None, ["run.duration_s=3", "run.spin_s=0"])  # two threads: sleep, don't spin
     channel = _channel()
     results = {}
@@ -52,11 +53,12 @@ def test_split_nodes_wait_for_each_other_and_stabilise(fmu_path, tmp_path, fine_
         plant = threading.Thread(target=lambda: results.setdefault(
             "p", run_plant_node(sc, plant_bus, out_dir=tmp_path / "plant", fmu_path=fmu_path)))
         plant.start()
+        assert ctrl_bus.recv(timeout=30) is not None  # the plant is up, waiting and sending its angle
         time.sleep(0.3)
         results["c"] = run_controller_node(sc, ctrl_bus, out_dir=tmp_path / "controller")
         plant.join(timeout=30)
     p, c = results["p"], results["c"]
-    assert p.metrics["wait_s"] > 0.2  # it waited for the controller ...
+    assert p.metrics["wait_s"] > 0.3  # it waited for the controller (0.3 s and the controller's set-up) ...
     phi = p.columns["phi"]
     assert phi[0] == pytest.approx(math.pi / 9, abs=1e-12)  # ... holding the initial state, not falling
     assert p.metrics["stabilized"] and c.metrics["stabilized"]
