@@ -119,10 +119,13 @@ def timing_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
     if setup:
         cpu = setup.get("cpu")
         refused = "; ".join(refusals(setup))
+        idle = setup.get("idle_latency_us")
         rows.append(("scheduling", f"{setup.get('scheduler', 'normal')}"
-                     f"{'' if cpu is None else f', CPU {cpu}'}{'  (' + refused + ')' if refused else ''}"))
+                     f"{'' if cpu is None else f', CPU {cpu}'}"
+                     f"{'' if idle is None else ', idle CPUs poll' if idle == 0 else f', wake-up <= {idle} us'}"
+                     f"{'  (' + refused + ')' if refused else ''}"))
     if m.get("log_overflows"):
-        rows.append(("CAN log frames lost (buffer full)", str(m["log_overflows"])))
+        rows.append(("CAN log frames lost (pipe full)", str(m["log_overflows"])))
     return rows
 
 

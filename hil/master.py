@@ -459,7 +459,7 @@ def _realtime_section(sc: Scenario) -> Any:
     """Real time: CPU affinity, SCHED_FIFO and a short switch interval for the loop (hil.rt)."""
     if sc["run.mode"] != "realtime":
         return contextlib.nullcontext({})
-    return rt.realtime_section(rt.pick_cpu(sc["run.cpu"]), sc["run.rt_priority"])
+    return rt.realtime_section(rt.pick_cpu(sc["run.cpu"]), sc["run.rt_priority"], sc["run.idle_latency_us"])
 
 
 def _realtime_metrics(actuation: list[float], report: dict[str, Any], log: Any) -> dict[str, Any]:

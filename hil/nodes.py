@@ -169,7 +169,7 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         wall0 = time.perf_counter()
         started, report, loop = -1.0, {}, None
         try:
-            with rt.realtime_section(node.cpu, sc["run.rt_priority"]) as report:
+            with rt.realtime_section(node.cpu, sc["run.rt_priority"], sc["run.idle_latency_us"]) as report:
                 node.start_clock()
                 started = _plant_hold(node, io, plant) if sc["plant.start"] == "on_command" else node.epoch0
                 if started >= 0:
@@ -321,7 +321,7 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
     interrupted = False
     report: dict[str, Any] = {}
     try:
-        with rt.realtime_section(node.cpu, sc["run.rt_priority"]) as report:
+        with rt.realtime_section(node.cpu, sc["run.rt_priority"], sc["run.idle_latency_us"]) as report:
             node.start_clock()
             k = 0
             perf = time.perf_counter

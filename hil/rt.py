@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import os
+import struct
 import sys
 from typing import Any, Iterator
 
@@ -39,9 +40,40 @@ def writer_cpus(loop_cpu: int | None) -> set[int] | None:
     return others or None
 
 
+#: The kernel's PM QoS interface for the CPUs' wake-up latency: a request holds while the file stays open.
+CPU_LATENCY_QOS = "/dev/cpu_dma_latency"
+
+
 @contextlib.contextmanager
-def realtime_section(cpu: int | None, priority: int) -> Iterator[dict[str, Any]]:
-    """Run the body as a real-time loop; yields the report (``cpu``, ``scheduler``, refusals) for metrics.json.
+def idle_latency(us: int, path: str = CPU_LATENCY_QOS) -> Iterator[dict[str, Any]]:
+    """Ask the kernel to keep the CPUs' wake-up latency at most ``us`` microseconds for the body (-1: not
+    asked); yields the report. 0 keeps idle CPUs polling instead of halting: a sleeping loop then wakes without
+    the CPU's (on a VM, the hypervisor's) wake-up from a halt, as cyclictest does by default."""
+    report: dict[str, Any] = {}
+    if us < 0:
+        yield report
+        return
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError as exc:
+        report["idle_latency_refused"] = f"CPU wake-up latency {us} us refused: {path}: {exc.strerror or exc}"
+        yield report
+        return
+    try:
+        os.write(fd, struct.pack("=i", us))
+        report["idle_latency_us"] = us
+    except OSError as exc:
+        report["idle_latency_refused"] = f"CPU wake-up latency {us} us refused: {path}: {exc.strerror or exc}"
+    try:
+        yield report
+    finally:
+        os.close(fd)  # the request ends with the file
+
+
+@contextlib.contextmanager
+def realtime_section(cpu: int | None, priority: int, idle_latency_us: int = -1) -> Iterator[dict[str, Any]]:
+    """Run the body as a real-time loop; yields the report (``cpu``, ``scheduler``, ``idle_latency_us``,
+    refusals) for metrics.json.
 
     Everything is restored on exit. Affinity and the scheduling policy apply to the calling thread only
     (Linux); the CAN log's writer process (hil.writer) keeps normal scheduling on the other CPUs.
@@ -74,7 +106,9 @@ def realtime_section(cpu: int | None, priority: int) -> Iterator[dict[str, Any]]
     else:
         report["scheduler"] = "normal"
     try:
-        yield report
+        with idle_latency(idle_latency_us) as latency:
+            report.update(latency)
+            yield report
     finally:
         if old_policy is not None:
             with contextlib.suppress(OSError):
@@ -91,5 +125,5 @@ def realtime_section(cpu: int | None, priority: int) -> Iterator[dict[str, Any]]
 def refusals(report: dict[str, Any]) -> list[str]:
     """What the system refused, as lines for the summary."""
     writer = report.get("writer", {})
-    return [report[k] for k in ("cpu_refused", "scheduler_refused") if k in report] + [
+    return [report[k] for k in ("cpu_refused", "scheduler_refused", "idle_latency_refused") if k in report] + [
         writer[k] for k in ("cpus_refused", "pipe_refused") if k in writer]

@@ -127,6 +127,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                    "real time: pin the loop to this CPU; -1 = the last one allowed (controller node: the one before)"),
         "rt_priority": Key(50, int, _in(0, 99), "",
                            "real time: SCHED_FIFO priority of the loop where permitted; 0 = normal scheduling"),
+        "idle_latency_us": Key(0, int, _in(-1, 10_000_000), "",
+                               "real time: CPU wake-up latency asked of the kernel while the loop runs (PM QoS, "
+                               "/dev/cpu_dma_latency) where permitted; 0 = idle CPUs poll; -1 = not asked", "us"),
     },
     "plant": {
         "m_p": Key(0.2, float, _in(1e-3, 1e3), "", "pendulum mass", "kg"),

@@ -1,10 +1,12 @@
-"""The CAN log's writer process (hil.writer): the same file as writing in-process, a loop side that never blocks
-and counts what a full pipe refused, errors raised at the end naming the file, a log finished even when the
-loop's process is killed."""
+"""Real time off the loop: the CAN log's writer process (hil.writer) writes the file writing in-process
+writes, its loop side never blocks and counts what a full pipe refused, its errors are raised at the end naming
+the file, its log is finished even when the loop's process is killed; the CPUs' wake-up latency request
+(hil.rt) holds for the real-time section only."""
 from __future__ import annotations
 
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -15,6 +17,7 @@ import pytest
 
 from bus.canlog import CanLogWriter
 from bus.channel import BIT_ERROR, BusStateChange, _error_frame, data_frame
+from hil import rt
 from hil.errors import OutputError
 from hil.writer import LogWriterProcess
 
@@ -164,3 +167,31 @@ def test_ctrl_c_in_the_terminal_does_not_reach_the_writer(tmp_path: Path) -> Non
         w.on_message_received(data_frame(0x100, bytes([k]), 1e-3 * k))
     w.stop()
     assert [m.data[0] for m in can.BLFReader(str(tmp_path / "can.blf"))] == list(range(10))
+
+
+def _qos_value() -> int:
+    fd = os.open(rt.CPU_LATENCY_QOS, os.O_RDONLY)
+    try:
+        return struct.unpack("=i", os.read(fd, 4))[0]
+    finally:
+        os.close(fd)
+
+
+def test_the_loop_asks_for_polling_idle_cpus_and_gives_the_request_back() -> None:
+    """The kernel's aggregate CPU wake-up latency (PM QoS) is 0 while a real-time section holds it and back to
+    what it was after; a refused request is reported, not raised."""
+    if not os.access(rt.CPU_LATENCY_QOS, os.W_OK):
+        pytest.skip(f"{rt.CPU_LATENCY_QOS} is not writable here")
+    before = _qos_value()
+    with rt.realtime_section(None, 0, 0) as report:
+        assert report["idle_latency_us"] == 0 and _qos_value() == 0
+    assert _qos_value() == before
+    with rt.realtime_section(None, 0, -1) as report:
+        assert "idle_latency_us" not in report and _qos_value() == before
+
+
+def test_a_refused_latency_request_is_reported(tmp_path: Path) -> None:
+    with rt.idle_latency(0, str(tmp_path / "no-such-device")) as report:
+        assert "idle_latency_us" not in report
+        assert "refused" in report["idle_latency_refused"] and "No such file" in report["idle_latency_refused"]
+    assert rt.refusals(report) == [report["idle_latency_refused"]]

@@ -47,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{100 * m['late_fraction_0p5ms']:7.3f}% {_us(m['lateness_p50_s'])} {_us(m['lateness_p99_s'])} "
                   f"{_us(m['lateness_max_s'])} {m['log_overflows']:8d}  {load0:6.2f} / {load1:6.2f}"
                   f"                      {setup.get('scheduler')}, CPU {setup.get('cpu')}"
+                  f"{', idle CPUs poll' if setup.get('idle_latency_us') == 0 else ''}"
                   f"{' (' + refused + ')' if refused else ''}")
     full = results["full recording"]
     ok = full["late_fraction_0p5ms"] <= 1e-3 and full["lateness_p99_s"] < 100e-6
