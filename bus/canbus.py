@@ -178,8 +178,9 @@ class RealtimeLink:
         self._held["plant"].append(msg)
         return True
 
-    def attach_log(self, log: Any) -> None:
-        """Feed ``log`` the traffic as node ``log.node`` sees it (own frames Tx, received frames Rx)."""
+    def attach_log(self, log: Any, *, batch: int = 1) -> None:
+        """Feed ``log`` the traffic as node ``log.node`` sees it (own frames Tx, received frames Rx), each frame
+        as it is seen (``batch`` is the channel model's and has no use here)."""
         self._log = log
         self._log_node = getattr(log, "node", "controller")
 

@@ -266,6 +266,8 @@ def _error_frame(t: float, msg: can.Message, *, code: int, position: int, sender
 
 #: Log events buffered before they are sorted and written (bounded memory, amortised ordering).
 LOG_BATCH = 2048
+#: The same in real time: a few frames per write, so no tick pays for writing thousands at once.
+REALTIME_LOG_BATCH = 4
 
 
 class _Frame:
@@ -341,6 +343,7 @@ class Channel:
         self.nodes = tuple(nodes)
         self.log = log
         self._log_node = getattr(log, "node", "controller")
+        self._log_batch = LOG_BATCH
         self._rng = random.Random(config.seed)
         self._bit_s = 1.0 / config.bitrate
         self._node = {n: _Node(n) for n in self.nodes}
@@ -372,10 +375,12 @@ class Channel:
         self.latencies: list[float] = []
         self.latency_max_s = 0.0
 
-    def attach_log(self, log: Any) -> None:
-        """Start feeding ``log`` (a python-can listener) the traffic, as the ``log`` argument does."""
+    def attach_log(self, log: Any, *, batch: int = LOG_BATCH) -> None:
+        """Start feeding ``log`` (a python-can listener) the traffic, as the ``log`` argument does, sorted and
+        written every ``batch`` events (:data:`LOG_BATCH`; :data:`REALTIME_LOG_BATCH` on a wall-clock loop)."""
         self.log = log
         self._log_node = getattr(log, "node", "controller")
+        self._log_batch = int(batch)
 
     # -- submitting ------------------------------------------------------------------------------------------
     def submit(self, t: float, msg: can.Message, sender: str) -> None:
@@ -768,7 +773,7 @@ class Channel:
         for d in out:
             if d.receiver == self._log_node:
                 events.append((d.msg.timestamp, self._next_log_seq(), d.msg))
-        if len(events) >= LOG_BATCH:
+        if len(events) >= self._log_batch:
             self._flush_log(t)
 
     def _flush_log(self, t: float) -> None:
@@ -909,9 +914,9 @@ class LockstepLink:
             self.shutdown()
             raise
 
-    def attach_log(self, log: Any) -> None:
+    def attach_log(self, log: Any, *, batch: int = LOG_BATCH) -> None:
         """Feed ``log`` the traffic (see :meth:`Channel.attach_log`)."""
-        self.channel.attach_log(log)
+        self.channel.attach_log(log, batch=batch)
 
     def flush_log(self) -> None:
         """Write what the log holds up to now (see :meth:`Channel.flush_log`)."""

@@ -19,6 +19,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from bus.channel import LOG_BATCH, REALTIME_LOG_BATCH
 from hil import rt, signals
 from hil.recorder import RunBuffers
 from hil.scenario import Scenario
@@ -110,7 +111,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
                     log = outputs.open_can_log(scenario, out_dir, realtime=realtime,
                                                cpus=rt.writer_cpus(rt.pick_cpu(scenario["run.cpu"])))
                     if log is not None:
-                        rig.link.attach_log(log)
+                        rig.link.attach_log(log, batch=REALTIME_LOG_BATCH if realtime else LOG_BATCH)
     except BaseException:
         with signals.deferred():
             _close(rig, log)
