@@ -111,7 +111,7 @@ class LogWriterProcess:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "hil.writer", str(self.path), node, repr(float(period_s))],
                 stdin=rfd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
-                cwd=os.getcwd(), env={**os.environ, "PYTHONPATH": _import_path()})
+                env={**os.environ, "PYTHONPATH": _import_path()})
         except BaseException:
             os.close(self._fd)
             raise
