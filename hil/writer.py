@@ -156,30 +156,48 @@ class LogWriterProcess:
 
     def on_message_received(self, msg: can.Message) -> None:
         """Queue ``msg`` (from the loop): never blocks; counted in ``overflows`` when the pipe is full."""
+        self._send(self._record(msg))
+
+    def write_many(self, msgs: list[can.Message]) -> None:
+        """Queue ``msgs`` in as few pipe writes as they fit in whole (PIPE_BUF bytes each); a write the full pipe
+        refuses is counted in ``overflows``, one per message."""
+        chunk: list[bytes] = []
+        size = 0
+        for msg in msgs:
+            record = self._record(msg)
+            if size + len(record) > _PIPE_BUF and chunk:
+                self._send(b"".join(chunk), len(chunk))
+                chunk, size = [], 0
+            chunk.append(record)
+            size += len(record)
+        if chunk:
+            self._send(b"".join(chunk), len(chunk))
+
+    def _record(self, msg: can.Message) -> bytes:
         data = msg.data
         channel = msg.channel
         if msg.__class__ is _Message and len(data) <= 8 and (channel is None or (
                 type(channel) is int and -1 < channel < 128)):
             flags = (msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2 | msg.is_rx << 3
                      | msg.is_fd << 4 | msg.bitrate_switch << 5 | msg.error_state_indicator << 6)
-            record = _FRAME.pack(_KIND_FRAME, msg.timestamp + self._offset, msg.arbitration_id, flags, msg.dlc,
-                                 len(data), -1 if channel is None else channel, bytes(data))
-        else:  # pickled as it is (the message is not changed), the child adds the offset
-            body = pickle.dumps(msg, pickle.HIGHEST_PROTOCOL)
-            record = _OTHER.pack(_KIND_OTHER, self._offset, len(body)) + body
-        self._send(record)
+            return _FRAME.pack(_KIND_FRAME, msg.timestamp + self._offset, msg.arbitration_id, flags, msg.dlc,
+                               len(data), -1 if channel is None else channel, bytes(data))
+        # pickled as it is (the message is not changed), the child adds the offset
+        body = pickle.dumps(msg, pickle.HIGHEST_PROTOCOL)
+        return _OTHER.pack(_KIND_OTHER, self._offset, len(body)) + body
 
-    def _send(self, record: bytes) -> None:
-        if len(record) > _PIPE_BUF or self._broken:  # could be written in part: refused whole
-            self.overflows += 1
+    def _send(self, records: bytes, n: int = 1) -> None:
+        """One write of ``n`` whole records, or none of them (counted)."""
+        if len(records) > _PIPE_BUF or self._broken:  # could be written in part: refused whole
+            self.overflows += n
             return
         try:
-            os.write(self._fd, record)
+            os.write(self._fd, records)
         except BlockingIOError:
-            self.overflows += 1
+            self.overflows += n
         except BrokenPipeError:  # the child is gone: stop() says why
             self._broken = True
-            self.overflows += 1
+            self.overflows += n
 
     def stop(self) -> None:
         """Close the pipe, let the child write what is left and close the file; raises its error if it had one

@@ -67,6 +67,24 @@ def test_the_process_writes_the_file_writing_in_process_writes(tmp_path: Path, s
                                             b.is_error_frame, b.dlc, bytes(b.data), b.is_rx)
 
 
+def test_batches_give_the_file_single_messages_give(tmp_path: Path) -> None:
+    """write_many (the channel model's batches) packs whole records into pipe writes: the same file."""
+    origin = 1.7e9
+    msgs = _traffic(origin)
+    one = LogWriterProcess(tmp_path / "one.blf")
+    many = LogWriterProcess(tmp_path / "many.blf")
+    for w in (one, many):
+        w.start(origin, shift=False)
+    for m in msgs:
+        one.on_message_received(m)
+    for k in range(0, len(msgs), 300):  # batches of 300 records span several pipe writes
+        many.write_many(msgs[k:k + 300])
+    one.stop()
+    many.stop()
+    assert many.overflows == 0 and many.written == len(msgs)
+    assert (tmp_path / "one.blf").read_bytes() == (tmp_path / "many.blf").read_bytes()
+
+
 def test_shifted_simulation_time_gives_the_same_log_as_unix_time(tmp_path: Path) -> None:
     """The channel model stamps simulation time; shifted by the origin, the log is the one of Unix times."""
     origin = 1.7e9 + 0.5
@@ -92,8 +110,9 @@ def test_a_stalled_writer_never_blocks_the_loop_and_every_frame_is_written_or_co
     os.kill(w.setup["pid"], signal.SIGSTOP)  # the child cannot read: the pipe fills up
     try:
         t0 = time.perf_counter()
-        for k in range(2000):
+        for k in range(0, 2000, 2):  # single messages and batches alike
             w.on_message_received(data_frame(0x100, k.to_bytes(2, "little"), 1e-3 * k))
+            w.write_many([data_frame(0x100, (k + 1).to_bytes(2, "little"), 1e-3 * (k + 1))])
         elapsed = time.perf_counter() - t0
     finally:
         os.kill(w.setup["pid"], signal.SIGCONT)
