@@ -266,6 +266,8 @@ def _error_frame(t: float, msg: can.Message, *, code: int, position: int, sender
 
 #: Log events buffered before they are sorted and written (bounded memory, amortised ordering).
 LOG_BATCH = 2048
+#: The same in real time: a few frames per write, so no tick pays for writing thousands at once.
+REALTIME_LOG_BATCH = 4
 
 
 class _Frame:
@@ -337,7 +339,7 @@ class Channel:
     # Slots: more than 30 instance attributes would leave CPython 3.11's shared-key instance dictionary (slower
     # attribute access on every frame); __dict__ keeps the object open to extra attributes.
     __slots__ = ("config", "nodes", "log", "_log_node", "_rng", "_bit_s", "_node", "_node_list", "_free_at",
-                 "_n_off", "_pending", "_deliveries", "_log_events", "_now", "_quiet", "_seq", "_log_seq",
+                 "_n_off", "_pending", "_deliveries", "_log_events", "_now", "_quiet", "_seq", "_log_seq", "_log_batch",
                  "_burst_left", "_bits_cache", "_p_attempt", "_fate", "_draws", "_jitter_only", "_random",
                  "_latency", "_jitter", "_ber", "_ifs_s", "_next_time", "_journal", "frames_sent",
                  "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions", "busy_time_s",
@@ -349,6 +351,7 @@ class Channel:
         self.nodes = tuple(nodes)
         self.log = log
         self._log_node = getattr(log, "node", "controller")
+        self._log_batch = LOG_BATCH
         self._rng = random.Random(config.seed)
         self._bit_s = 1.0 / config.bitrate
         self._node = {n: _Node(n) for n in self.nodes}
@@ -387,13 +390,16 @@ class Channel:
         self.latencies: list[float] = []
         self.latency_max_s = 0.0
 
-    def attach_log(self, log: Any) -> None:
-        """Start feeding ``log`` (a python-can listener) the traffic, as the ``log`` argument does.
+    def attach_log(self, log: Any, *, batch: int = LOG_BATCH) -> None:
+        """Start feeding ``log`` (a python-can listener) the traffic, as the ``log`` argument does, sorted and
+        written every ``batch`` events (:data:`LOG_BATCH`; :data:`REALTIME_LOG_BATCH` on a wall-clock loop).
 
-        A log with a ``write_many(messages)`` method (:class:`bus.canlog.CanLogWriter`) gets each batch in one
-        call; any other listener one ``on_message_received`` call per message."""
+        A log with a ``write_many(messages)`` method (:class:`bus.canlog.CanLogWriter`,
+        :class:`hil.writer.LogWriterProcess`) gets each batch in one call; any other listener one
+        ``on_message_received`` call per message."""
         self.log = log
         self._log_node = getattr(log, "node", "controller")
+        self._log_batch = int(batch)
 
     # -- submitting ------------------------------------------------------------------------------------------
     def submit(self, t: float, msg: can.Message, sender: str) -> None:
@@ -796,7 +802,7 @@ class Channel:
             if d.receiver == node:
                 self._log_seq = seq = self._log_seq + 1  # _next_log_seq(), inline
                 events.append((d.msg.timestamp, seq, d.msg))
-        if len(events) >= LOG_BATCH:
+        if len(events) >= self._log_batch:
             self._flush_log(t)
 
     def _flush_log(self, t: float) -> None:
@@ -943,9 +949,9 @@ class LockstepLink:
             self.shutdown()
             raise
 
-    def attach_log(self, log: Any) -> None:
+    def attach_log(self, log: Any, *, batch: int = LOG_BATCH) -> None:
         """Feed ``log`` the traffic (see :meth:`Channel.attach_log`)."""
-        self.channel.attach_log(log)
+        self.channel.attach_log(log, batch=batch)
 
     def flush_log(self) -> None:
         """Write what the log holds up to now (see :meth:`Channel.flush_log`)."""

@@ -2,14 +2,16 @@
 SCHED_FIFO where the system permits them (and a report of what it refused).
 
 The cyclic garbage collector pauses for milliseconds over the imported libraries' objects: it is frozen and
-disabled (the loop's own garbage is freed by reference counting). A writer thread holding the GIL when the loop
-wakes would keep it for the interpreter's switch interval (5 ms by default): the interval is cut to 50 us.
+disabled (the loop's own garbage is freed by reference counting). Another thread holding the GIL when the loop
+wakes (a progress bar's monitor, a library's) would keep it for the interpreter's switch interval (5 ms by
+default): the interval is cut to 50 us.
 """
 from __future__ import annotations
 
 import contextlib
 import gc
 import os
+import struct
 import sys
 from typing import Any, Iterator
 
@@ -29,20 +31,52 @@ def pick_cpu(setting: int, side: str = "run") -> int | None:
     return allowed[-1]
 
 
-def writer_placement(loop_cpu: int | None, priority: int) -> dict[str, Any]:
-    """Scheduling of a writer thread beside a loop on ``loop_cpu`` at ``priority`` (hil.writer): just below
-    the loop, on the other CPUs (all of them on a single-CPU machine)."""
-    allowed = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set()
-    others = allowed - {loop_cpu}
-    return {"priority": priority - 1 if priority > 1 else 0, "cpus": others or None}
+def writer_cpus(loop_cpu: int | None) -> set[int] | None:
+    """The CPUs of a writer process beside a loop on ``loop_cpu`` (hil.writer): the others (None, anywhere, on a
+    single-CPU machine or where affinity is not supported)."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    others = set(os.sched_getaffinity(0)) - {loop_cpu}
+    return others or None
+
+
+#: The kernel's PM QoS interface for the CPUs' wake-up latency: a request holds while the file stays open.
+CPU_LATENCY_QOS = "/dev/cpu_dma_latency"
 
 
 @contextlib.contextmanager
-def realtime_section(cpu: int | None, priority: int) -> Iterator[dict[str, Any]]:
-    """Run the body as a real-time loop; yields the report (``cpu``, ``scheduler``, refusals) for metrics.json.
+def idle_latency(us: int, path: str = CPU_LATENCY_QOS) -> Iterator[dict[str, Any]]:
+    """Ask the kernel to keep the CPUs' wake-up latency at most ``us`` microseconds for the body (-1: not
+    asked); yields the report. 0 keeps idle CPUs polling instead of halting: a sleeping loop then wakes without
+    the CPU's (on a VM, the hypervisor's) wake-up from a halt, as cyclictest does by default."""
+    report: dict[str, Any] = {}
+    if us < 0:
+        yield report
+        return
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError as exc:
+        report["idle_latency_refused"] = f"CPU wake-up latency {us} us refused: {path}: {exc.strerror or exc}"
+        yield report
+        return
+    try:
+        os.write(fd, struct.pack("=i", us))
+        report["idle_latency_us"] = us
+    except OSError as exc:
+        report["idle_latency_refused"] = f"CPU wake-up latency {us} us refused: {path}: {exc.strerror or exc}"
+    try:
+        yield report
+    finally:
+        os.close(fd)  # the request ends with the file
+
+
+@contextlib.contextmanager
+def realtime_section(cpu: int | None, priority: int, idle_latency_us: int = -1) -> Iterator[dict[str, Any]]:
+    """Run the body as a real-time loop; yields the report (``cpu``, ``scheduler``, ``idle_latency_us``,
+    refusals) for metrics.json.
 
     Everything is restored on exit. Affinity and the scheduling policy apply to the calling thread only
-    (Linux): threads started before, such as the writer thread, keep normal scheduling on every CPU.
+    (Linux); the CAN log's writer process (hil.writer) keeps normal scheduling on the other CPUs.
     """
     report: dict[str, Any] = {"gc": "frozen and disabled", "switch_interval_s": SWITCH_INTERVAL_S}
     gc_was_enabled = gc.isenabled()
@@ -72,7 +106,9 @@ def realtime_section(cpu: int | None, priority: int) -> Iterator[dict[str, Any]]
     else:
         report["scheduler"] = "normal"
     try:
-        yield report
+        with idle_latency(idle_latency_us) as latency:
+            report.update(latency)
+            yield report
     finally:
         if old_policy is not None:
             with contextlib.suppress(OSError):
@@ -89,5 +125,5 @@ def realtime_section(cpu: int | None, priority: int) -> Iterator[dict[str, Any]]
 def refusals(report: dict[str, Any]) -> list[str]:
     """What the system refused, as lines for the summary."""
     writer = report.get("writer", {})
-    return [report[k] for k in ("cpu_refused", "scheduler_refused") if k in report] + [
-        writer[k] for k in ("cpus_refused", "scheduler_refused") if k in writer]
+    return [report[k] for k in ("cpu_refused", "scheduler_refused", "idle_latency_refused") if k in report] + [
+        writer[k] for k in ("cpus_refused", "pipe_refused") if k in writer]
