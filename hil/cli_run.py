@@ -124,6 +124,9 @@ def timing_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
                      f"{'' if cpu is None else f', CPU {cpu}'}"
                      f"{'' if idle is None else ', idle CPUs poll' if idle == 0 else f', wake-up <= {idle} us'}"
                      f"{'  (' + refused + ')' if refused else ''}"))
+        if setup.get("cpu_steal_s"):
+            rows.append(("CPU time taken by the hypervisor", f"{setup['cpu_steal_s'] * 1e3:.0f} ms "
+                         f"(steal time of the loop's CPU: it was late then, whatever the loop did)"))
     if m.get("log_overflows"):
         rows.append(("CAN log frames lost (pipe full)", str(m["log_overflows"])))
     return rows

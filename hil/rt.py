@@ -40,6 +40,22 @@ def writer_cpus(loop_cpu: int | None) -> set[int] | None:
     return others or None
 
 
+def cpu_steal_s(cpu: int | None, path: str = "/proc/stat") -> float | None:
+    """Time a hypervisor has run something else while ``cpu`` (None: all CPUs together) wanted to run, since
+    boot, s: the steal column of /proc/stat; None where it is not known. A real-time loop on a virtual machine
+    is late whenever the host takes its CPU away, whatever the loop does."""
+    name = "cpu" if cpu is None else f"cpu{cpu}"
+    try:
+        with open(path) as f:
+            for line in f:
+                fields = line.split()
+                if fields and fields[0] == name and len(fields) > 8:
+                    return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError):
+        return None
+    return None
+
+
 #: The kernel's PM QoS interface for the CPUs' wake-up latency: a request holds while the file stays open.
 CPU_LATENCY_QOS = "/dev/cpu_dma_latency"
 
@@ -105,11 +121,15 @@ def realtime_section(cpu: int | None, priority: int, idle_latency_us: int = -1) 
             report["scheduler_refused"] = f"SCHED_FIFO {priority} refused: {exc.strerror or exc}"
     else:
         report["scheduler"] = "normal"
+    steal0 = cpu_steal_s(report.get("cpu"))
     try:
         with idle_latency(idle_latency_us) as latency:
             report.update(latency)
             yield report
     finally:
+        steal1 = cpu_steal_s(report.get("cpu"))
+        if steal0 is not None and steal1 is not None:  # of the loop's CPU (all CPUs when not pinned)
+            report["cpu_steal_s"] = round(steal1 - steal0, 6)
         if old_policy is not None:
             with contextlib.suppress(OSError):
                 os.sched_setscheduler(0, old_policy[0], old_policy[1])

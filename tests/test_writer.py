@@ -214,3 +214,16 @@ def test_a_refused_latency_request_is_reported(tmp_path: Path) -> None:
         assert "idle_latency_us" not in report
         assert "refused" in report["idle_latency_refused"] and "No such file" in report["idle_latency_refused"]
     assert rt.refusals(report) == [report["idle_latency_refused"]]
+
+
+def test_steal_time_is_read_per_cpu_from_proc_stat(tmp_path: Path) -> None:
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  10 0 5 100 0 0 1 250 0 0\ncpu0 5 0 2 50 0 0 0 50 0 0\ncpu1 5 0 3 50 0 0 1 200 0 0\n"
+                    "intr 1 2 3\n")
+    hz = os.sysconf("SC_CLK_TCK")
+    assert rt.cpu_steal_s(None, str(stat)) == 250 / hz and rt.cpu_steal_s(1, str(stat)) == 200 / hz
+    assert rt.cpu_steal_s(7, str(stat)) is None and rt.cpu_steal_s(0, str(tmp_path / "none")) is None
+    with rt.realtime_section(None, 0, -1) as report:
+        pass
+    if os.path.exists("/proc/stat"):  # the loop's report: the steal time over the section, never negative
+        assert report["cpu_steal_s"] >= 0.0

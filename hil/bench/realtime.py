@@ -2,8 +2,9 @@
 (rerun, trace, BLF CAN log written off the loop) and with recording off.
 
 Prints, for each, the ticks more than 0.5 ms late (count and share), lateness p50/p99/max, the CAN log frames a
-full buffer could not take, the scheduling the system granted, and the load average beside them (the
-figures only mean something on an otherwise idle machine). Target (issue 9), idle 2-core machine, full
+full pipe could not take, the steal time of the loop's CPU (on a virtual machine: the time the host ran
+something else on it, when no guest program can be on time), the scheduling the system granted, and the load
+average beside them (the figures only mean something on an otherwise idle machine and host). Target (issue 9), idle 2-core machine, full
 recording: at most 0.1% of ticks more than 0.5 ms late and p99 lateness below 100 us.
 """
 from __future__ import annotations
@@ -31,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     base = ["run.mode=realtime", f"run.duration_s={args.duration}", "run.progress=false", *args.overrides]
     print(f"real time, default scenario, {args.duration:g} s at 1 kHz; CPUs {len(os.sched_getaffinity(0))}")
     print(f"{'':22} {'ticks':>7} {'> 0.5 ms':>9} {'share':>8} {'p50':>9} {'p99':>9} {'max':>9} {'log lost':>8}"
-          f"  load average before / after (1 min)  scheduling")
+          f" {'steal':>8}  load average before / after (1 min)  scheduling")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, record in (("full recording", True), ("recording off", False)):
@@ -45,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
             refused = "; ".join(refusals(setup))
             print(f"{name:22} {m['controller_ticks']:7d} {m['deadline_misses']:9d} "
                   f"{100 * m['late_fraction_0p5ms']:7.3f}% {_us(m['lateness_p50_s'])} {_us(m['lateness_p99_s'])} "
-                  f"{_us(m['lateness_max_s'])} {m['log_overflows']:8d}  {load0:6.2f} / {load1:6.2f}"
+                  f"{_us(m['lateness_max_s'])} {m['log_overflows']:8d} {_steal(setup)}  {load0:6.2f} / {load1:6.2f}"
                   f"                      {setup.get('scheduler')}, CPU {setup.get('cpu')}"
                   f"{', idle CPUs poll' if setup.get('idle_latency_us') == 0 else ''}"
                   f"{' (' + refused + ')' if refused else ''}")
@@ -55,6 +56,12 @@ def run(args: argparse.Namespace) -> int:
           f"{'met' if ok else 'not met'} ({100 * full['late_fraction_0p5ms']:.3f} %, "
           f"p99 {full['lateness_p99_s'] * 1e6:.1f} us)")
     return 0
+
+
+def _steal(setup: dict) -> str:
+    """The loop CPU's steal time (what the hypervisor took), ms."""
+    steal = setup.get("cpu_steal_s")
+    return f"{'n/a':>8}" if steal is None else f"{steal * 1e3:6.0f}ms"
 
 
 def _us(v: float) -> str:
