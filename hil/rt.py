@@ -66,24 +66,19 @@ def idle_latency(us: int, path: str = CPU_LATENCY_QOS) -> Iterator[dict[str, Any
     asked); yields the report. 0 keeps idle CPUs polling instead of halting: a sleeping loop then wakes without
     the CPU's (on a VM, the hypervisor's) wake-up from a halt, as cyclictest does by default."""
     report: dict[str, Any] = {}
-    if us < 0:
-        yield report
-        return
-    try:
-        fd = os.open(path, os.O_WRONLY)
-    except OSError as exc:
-        report["idle_latency_refused"] = f"CPU wake-up latency {us} us refused: {path}: {exc.strerror or exc}"
-        yield report
-        return
-    try:
-        os.write(fd, struct.pack("=i", us))
-        report["idle_latency_us"] = us
-    except OSError as exc:
-        report["idle_latency_refused"] = f"CPU wake-up latency {us} us refused: {path}: {exc.strerror or exc}"
+    fd = None
+    if us >= 0:
+        try:
+            fd = os.open(path, os.O_WRONLY)
+            os.write(fd, struct.pack("=i", us))
+            report["idle_latency_us"] = us
+        except OSError as exc:
+            report["idle_latency_refused"] = f"CPU wake-up latency {us} us refused: {path}: {exc.strerror or exc}"
     try:
         yield report
     finally:
-        os.close(fd)  # the request ends with the file
+        if fd is not None:
+            os.close(fd)  # the request ends with the file
 
 
 @contextlib.contextmanager
