@@ -193,3 +193,27 @@ def test_flat_row_buffer_gives_the_columns_of_row_tuples():
     for name in ROW_COLUMNS:
         assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
     assert RunBuffers().arrays()["t"].size == 0
+
+
+def test_trace_csv_reads_back_every_double_exactly_with_the_csv_module(tmp_path):
+    """trace.csv holds each double as text that Python's float() (an independent parser) turns back into the same
+    bits: random bit patterns over the whole range, subnormals, signed zero, infinities and NaN."""
+    import csv
+
+    from hil.recorder import write_trace
+
+    rng = np.random.default_rng(7)
+    bits = rng.integers(0, 2**63, 4000, dtype=np.int64).view(float)
+    bits = bits[np.isfinite(bits)] * np.where(rng.random(bits[np.isfinite(bits)].size) < 0.5, -1.0, 1.0)
+    special = np.array([0.0, -0.0, 5e-324, -2.2250738585072014e-308, 1.7976931348623157e308, np.inf, -np.inf,
+                        np.nan, 0.1, 1 / 3, 1e16, 1e-7, 123456789.0])
+    values = np.concatenate([special, bits, rng.normal(size=4000) * 10.0 ** rng.integers(-15, 15, 4000)])
+    arrays = {name: np.roll(values, i) for i, name in enumerate(TRACE_COLUMNS)}
+    write_trace(tmp_path / "trace.csv", arrays)
+    with open(tmp_path / "trace.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == list(TRACE_COLUMNS) and len(rows) == values.size + 1
+    for i, name in enumerate(TRACE_COLUMNS):
+        back = np.array([float(r[i]) for r in rows[1:]])
+        same = (back.view(np.int64) == arrays[name].view(np.int64)) | (np.isnan(back) & np.isnan(arrays[name]))
+        assert same.all(), [(rows[1 + j][i], arrays[name][j]) for j in np.flatnonzero(~same)[:3]]
