@@ -187,6 +187,15 @@ class Delivery:
 _new_object = object.__new__
 
 
+def _c_stuff_bits() -> Any:
+    """``fastbus.stuff_bits(can_id, data)`` (bus.fast), or None where the extension is not available (the
+    channel then counts with bus.timing's tables and caches the counts of repeated payloads)."""
+    from bus import fast
+
+    mod = fast.module()
+    return mod.stuff_bits if mod is not None else None
+
+
 def data_frame(can_id: int, data: bytes, timestamp: float, *, is_rx: bool = False) -> can.Message:
     """A classical base-format data frame, the Message ``can.Message(...)`` would build, without its argument
     checks (a third of the cost: the rig builds two or three per millisecond). For frames that are valid by
@@ -340,7 +349,7 @@ class Channel:
     # attribute access on every frame); __dict__ keeps the object open to extra attributes.
     __slots__ = ("config", "nodes", "log", "_log_node", "_rng", "_bit_s", "_node", "_node_list", "_free_at",
                  "_n_off", "_pending", "_deliveries", "_log_events", "_now", "_quiet", "_seq", "_log_seq", "_log_batch",
-                 "_burst_left", "_bits_cache", "_p_attempt", "_fate", "_draws", "_jitter_only", "_random",
+                 "_burst_left", "_bits_cache", "_c_stuff", "_p_attempt", "_fate", "_draws", "_jitter_only", "_random",
                  "_latency", "_jitter", "_ber", "_ifs_s", "_next_time", "_journal", "frames_sent",
                  "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions", "busy_time_s",
                  "latencies", "latency_max_s", "__dict__")
@@ -369,6 +378,7 @@ class Channel:
         self._log_seq = 0
         self._burst_left = 0
         self._bits_cache: dict[tuple[int, bytes], int] = {}  # payloads repeat while the pendulum is still
+        self._c_stuff = _c_stuff_bits()  # stuff-bit counts in C (bus.fast), or None: the cache above
         self._p_attempt: dict[int, float] = {}  # frame bits -> probability that an attempt is hit
         self._fate = (config.burst_drop_rate, config.burst_length, config.drop_rate, config.latency_s,
                       config.jitter_s, config.payload_fault_rate, config.bit_error_rate)
@@ -425,10 +435,11 @@ class Channel:
             return
         self._seq = seq = self._seq + 1
         can_id, data = msg.arbitration_id, msg.data
-        key = (can_id, bytes(data))
-        cache = self._bits_cache
-        bits = cache.get(key)
-        if bits is None:
+        c_stuff = self._c_stuff
+        if c_stuff is not None and 0 <= can_id <= 0x7FF and len(data) <= 8:  # frame_bits, in C (bus.fast)
+            bits = 34 + 8 * len(data) + c_stuff(can_id, data) + TAIL_BITS + IFS_BITS
+        elif (bits := self._bits_cache.get(key := (can_id, bytes(data)))) is None:
+            cache = self._bits_cache
             if len(cache) >= 4096:
                 cache.clear()
             n = len(data)

@@ -110,6 +110,15 @@ def crc8_j1850(data: bytes, init: int = 0xFF, xorout: int = 0xFF) -> int:
     return crc ^ xorout
 
 
+def _c_crc8():
+    """``fastbus.crc8(crc, data, start)`` (bus.fast: the register continued over ``data[start:]`` in C), or None
+    where the extension is not available; the Python loops of the callers give the same register."""
+    from bus import fast
+
+    mod = fast.module()
+    return mod.crc8 if mod is not None else None
+
+
 def p01_start_register(data_id: int, mode: int, counter: int) -> int:
     """The Profile 1 CRC register after the data ID bytes of ``mode`` for a frame carrying ``counter``."""
     table = _CRC8_TABLE
@@ -363,6 +372,7 @@ class _Tx:
         self._nibble = ((msg.data_id >> 8) & 0x0F) << 12 if msg.data_id_mode == E2E_P01_DATAID_NIBBLE else 0
         self._dlc = msg.dlc
         self._pairs, self._odd = _PAIRS[msg.dlc], msg.dlc > 1 and msg.dlc % 2 == 0  # bytes 1.. in pairs, a last one
+        self._crc8 = _c_crc8()  # the same register in C (bus.fast), or None
         self._f = {name: _Field(s) for name, s in msg.signals.items()}
 
     def reset(self) -> None:
@@ -396,11 +406,15 @@ class _Tx:
         self.counter = counter + 1 if counter < E2E_P01_MAXCOUNTER else 0
         crc = self._start[counter]
         raw = body.to_bytes(self._dlc, "little")
-        pairs = _CRC8_PAIRS
-        for w in self._pairs.unpack_from(raw, 1):
-            crc = pairs[(crc << 8) ^ w]
-        if self._odd:
-            crc = _CRC8_TABLE[crc ^ raw[-1]]
+        crc8 = self._crc8
+        if crc8 is not None:
+            crc = crc8(crc, raw, 1)
+        else:
+            pairs = _CRC8_PAIRS
+            for w in self._pairs.unpack_from(raw, 1):
+                crc = pairs[(crc << 8) ^ w]
+            if self._odd:
+                crc = _CRC8_TABLE[crc ^ raw[-1]]
         return (body | crc).to_bytes(self._dlc, "little")
 
 
@@ -424,6 +438,7 @@ class P01Receiver:
         self._nibble = ((msg.data_id >> 8) & 0x0F) << 4 if nibble else 0
         self._dlc = msg.dlc
         self._pairs, self._odd = _PAIRS[msg.dlc], msg.dlc > 1 and msg.dlc % 2 == 0  # bytes 1.. in pairs, a last one
+        self._crc8 = _c_crc8()  # the same register in C (bus.fast), or None
         self._f = {name: _Field(s) for name, s in msg.signals.items()}
         #: Check calls and refused frames, indexed by status (``counts[RX_OK]`` frames with status OK).
         self.counts = [0] * len(RX_STATUS_NAMES)
@@ -474,11 +489,15 @@ class P01Receiver:
         b1 = data[1]
         received = b1 & 0x0F
         crc = self._start[received]
-        pairs = _CRC8_PAIRS
-        for w in self._pairs.unpack_from(data, 1):
-            crc = pairs[(crc << 8) ^ w]
-        if self._odd:
-            crc = _CRC8_TABLE[crc ^ data[-1]]
+        crc8 = self._crc8
+        if crc8 is not None:
+            crc = crc8(crc, data, 1)
+        else:
+            pairs = _CRC8_PAIRS
+            for w in self._pairs.unpack_from(data, 1):
+                crc = pairs[(crc << 8) ^ w]
+            if self._odd:
+                crc = _CRC8_TABLE[crc ^ data[-1]]
         if crc != data[0] or (b1 & self._nibble_mask) != self._nibble or received > E2E_P01_MAXCOUNTER:
             status = E2E_P01STATUS_WRONGCRC  # counter 15 is never sent: refused with the CRC failures
         elif self.wait_for_first_data:

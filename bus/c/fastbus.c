@@ -1,0 +1,135 @@
+/* The bus model's two per-frame integer computations in C, as a CPython extension (bus/fast.py builds and loads
+ * it; bus/timing.py and bus/codec.py keep the Python versions, which the tests compare it with bit for bit):
+ *
+ *   stuff_bits(can_id, data) -> int  stuff bits of a classical base-format data frame, SOF through the CRC
+ *                                    sequence (ISO 11898-1: after five equal bits the transmitter inserts one of
+ *                                    the other value, which counts towards the next run)
+ *   crc8(crc, data, start) -> int    the CRC-8 of E2E Profile 1 (SAE J1850 polynomial 0x1D, no reflection, no
+ *                                    final XOR here) continued from register crc over data[start:]
+ *
+ * Integers only: no floating point, so the results are the same on every platform.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <stdint.h>
+
+#define CRC15_POLY 0x4599u
+#define CRC8_POLY 0x1Du
+
+static uint8_t crc8_table[256];
+
+typedef struct {
+    unsigned crc;    /* CRC-15 register */
+    int value;       /* value of the current run of equal bits (-1 before the first bit) */
+    int count;       /* length of that run */
+    long stuffs;     /* stuff bits so far */
+} stuffer;
+
+/* one bit of the stuffed part (SOF through the data field): it enters the CRC and the run count */
+static void feed(stuffer *s, int bit, int crc) {
+    if (crc) {
+        unsigned top = ((s->crc >> 14) & 1u) ^ (unsigned)bit;
+        s->crc = (s->crc << 1) & 0x7FFFu;
+        if (top)
+            s->crc ^= CRC15_POLY;
+    }
+    if (bit == s->value) {
+        s->count += 1;
+    } else {
+        s->value = bit;
+        s->count = 1;
+    }
+    if (s->count == 5) { /* a stuff bit of the other value: it starts the next run */
+        s->stuffs += 1;
+        s->value = 1 - s->value;
+        s->count = 1;
+    }
+}
+
+static PyObject *stuff_bits(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "stuff_bits(can_id, data) takes 2 arguments");
+        return NULL;
+    }
+    long can_id = PyLong_AsLong(args[0]);
+    if (can_id == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer buf;
+    if (PyObject_GetBuffer(args[1], &buf, PyBUF_SIMPLE) < 0)
+        return NULL;
+    if (can_id < 0 || can_id > 0x7FF || buf.len > 8) {
+        PyBuffer_Release(&buf);
+        PyErr_Format(PyExc_ValueError, "stuff_bits: an 11-bit identifier and at most 8 bytes, got 0x%lx and %zd",
+                     can_id, buf.len);
+        return NULL;
+    }
+    const unsigned char *data = (const unsigned char *)buf.buf;
+    int dlc = (int)buf.len;
+    stuffer s = {0u, -1, 0, 0};
+    feed(&s, 0, 1); /* SOF */
+    for (int i = 10; i >= 0; --i)
+        feed(&s, (int)((can_id >> i) & 1), 1);
+    for (int i = 0; i < 3; ++i) /* RTR, IDE, r0: dominant */
+        feed(&s, 0, 1);
+    for (int i = 3; i >= 0; --i)
+        feed(&s, (dlc >> i) & 1, 1);
+    for (int k = 0; k < dlc; ++k)
+        for (int i = 7; i >= 0; --i)
+            feed(&s, (data[k] >> i) & 1, 1);
+    unsigned crc = s.crc;
+    for (int i = 14; i >= 0; --i) /* the CRC sequence is stuffed too */
+        feed(&s, (int)((crc >> i) & 1u), 0);
+    PyBuffer_Release(&buf);
+    return PyLong_FromLong(s.stuffs);
+}
+
+static PyObject *crc8(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "crc8(crc, data, start) takes 3 arguments");
+        return NULL;
+    }
+    long crc = PyLong_AsLong(args[0]);
+    if (crc == -1 && PyErr_Occurred())
+        return NULL;
+    Py_ssize_t start = PyLong_AsSsize_t(args[2]);
+    if (start == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer buf;
+    if (PyObject_GetBuffer(args[1], &buf, PyBUF_SIMPLE) < 0)
+        return NULL;
+    if (crc < 0 || crc > 0xFF || start < 0 || start > buf.len) {
+        Py_ssize_t len = buf.len;
+        PyBuffer_Release(&buf);
+        PyErr_Format(PyExc_ValueError, "crc8: register 0..255 and start 0..%zd, got %ld and %zd", len, crc, start);
+        return NULL;
+    }
+    const unsigned char *data = (const unsigned char *)buf.buf;
+    unsigned r = (unsigned)crc;
+    for (Py_ssize_t k = start; k < buf.len; ++k)
+        r = crc8_table[r ^ data[k]];
+    PyBuffer_Release(&buf);
+    return PyLong_FromLong((long)r);
+}
+
+static PyMethodDef methods[] = {
+    {"stuff_bits", (PyCFunction)(void (*)(void))stuff_bits, METH_FASTCALL,
+     "stuff_bits(can_id, data): stuff bits of a base-format data frame, SOF through the CRC sequence"},
+    {"crc8", (PyCFunction)(void (*)(void))crc8, METH_FASTCALL,
+     "crc8(crc, data, start): the CRC-8 (0x1D) register continued over data[start:]"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "fastbus", NULL, -1, methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit_fastbus(void) {
+    for (unsigned i = 0; i < 256; ++i) {
+        unsigned c = i;
+        for (int b = 0; b < 8; ++b)
+            c = (c & 0x80u) ? ((c << 1) ^ CRC8_POLY) & 0xFFu : (c << 1) & 0xFFu;
+        crc8_table[i] = (uint8_t)c;
+    }
+    return PyModule_Create(&module);
+}
