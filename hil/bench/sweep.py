@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import tempfile
 import time
 from pathlib import Path
 
 import fmpy
 
+from hil import rt
 from hil.master import run_scenario
 from hil.scenario import load_scenario
 from hil.sweep import Engine, _payload, execute_run, expand, parse_spec, run_sweep
@@ -23,12 +25,13 @@ from plant_fmu.build import build_fmu
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--repeat", type=int, default=3, help="rounds of the single-run timings (best is kept)")
+    p.add_argument("--repeat", type=int, default=5, help="rounds of the single-run timings (best is kept; default 5)")
     p.add_argument("--runs", type=int, default=8, help="runs of each timed sweep (default 8)")
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds of each run (default 10)")
 
 
 def run(args: argparse.Namespace) -> int:
+    steal0, wall0, load0 = rt.cpu_steal_s(None), time.perf_counter(), os.getloadavg()[0]
     fmu = str(build_fmu())
     spec = parse_spec({"seeds": args.runs, "set": {"run.duration_s": args.duration}})
     sweep_runs = expand(spec)
@@ -69,4 +72,9 @@ def run(args: argparse.Namespace) -> int:
           f"ratio {rate[2] / rate[1]:5.2f} x 1 worker (target >= 1.7)")
     print(f"sweep machinery per run (1 worker):            {(args.runs / rate[1] - busy[1]) / args.runs * 1e3:8.1f} ms   "
           f"{100 * overhead:5.1f} % of the run (target <= 20)")
+    steal1, wall1 = rt.cpu_steal_s(None), time.perf_counter()
+    steal = "n/a" if steal0 is None or steal1 is None else \
+        f"{100 * (steal1 - steal0) / ((wall1 - wall0) * (os.cpu_count() or 1)):.1f} % of the CPU time"
+    print(f"machine during the bench: host steal {steal}, load average {load0:.2f} before, "
+          f"{os.getloadavg()[0]:.2f} after (1 min)")
     return 0
