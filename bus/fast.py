@@ -47,7 +47,7 @@ def module_path() -> Path:
 def build(*, force: bool = False) -> Path:
     """The extension, from the cache when its SHA-256 checks out; BuildError (controller.errors) when it cannot
     be built: no compiler, no Python headers, or a compile error (its first line)."""
-    from controller.cbuild import _run_compiler, compiler, file_sha256
+    from controller.cbuild import run_compiler, compiler, file_sha256
     from controller.errors import BuildError
 
     lib = module_path()
@@ -64,7 +64,7 @@ def build(*, force: bool = False) -> Path:
     lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="cartpole-fastbus-", dir=lib.parent) as tmp:
         out = Path(tmp) / lib.name
-        _run_compiler([*cc, *FLAGS, "-I", include, str(SOURCE), "-o", str(out)], "bus extension")
+        run_compiler([*cc, *FLAGS, "-I", include, str(SOURCE), "-o", str(out)], "bus extension")
         tmp_digest = Path(tmp) / digest.name
         tmp_digest.write_text(file_sha256(out) + "\n")
         os.replace(out, lib)  # atomic: a concurrent builder (another sweep worker) never sees half a module

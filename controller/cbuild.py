@@ -70,7 +70,7 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _run_compiler(cmd: list[str], what: str) -> None:
+def run_compiler(cmd: list[str], what: str) -> None:
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True)
     except OSError as exc:
@@ -115,7 +115,7 @@ def build_library(precision: str = "double", *, force: bool = False, name: str =
     with tempfile.TemporaryDirectory(prefix="cartpole-cfw-", dir=lib.parent) as tmp:
         out = Path(tmp) / lib.name
         sources = [str(SOURCE_DIR / n) for n in CORE_SOURCES] + [str(p) for p in extra_sources]
-        _run_compiler([*cc, *HOST_FLAGS, *precision_flags(precision), "-I", str(SOURCE_DIR), *sources,
+        run_compiler([*cc, *HOST_FLAGS, *precision_flags(precision), "-I", str(SOURCE_DIR), *sources,
                        "-o", str(out), "-lm"], "C firmware")
         tmp_digest = Path(tmp) / digest.name
         tmp_digest.write_text(file_sha256(out) + "\n")
@@ -132,6 +132,6 @@ def cross_compile(out_dir: Path, precision: str = "float") -> Path:
     if not shutil.which(ARM_CC):
         raise BuildError(f"no cross compiler: {ARM_CC!r} is not on PATH (Debian package gcc-arm-none-eabi)")
     out = Path(out_dir) / f"cfw-cortex-m4-{precision}.o"
-    _run_compiler([ARM_CC, *ARM_FLAGS, "-Werror", *precision_flags(precision), "-I", str(SOURCE_DIR), "-c",
+    run_compiler([ARM_CC, *ARM_FLAGS, "-Werror", *precision_flags(precision), "-I", str(SOURCE_DIR), "-c",
                    str(SOURCE_DIR / CORE_SOURCES[0]), "-o", str(out)], "firmware core for the Cortex-M4")
     return out
