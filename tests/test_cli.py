@@ -12,10 +12,21 @@ def _cli(*args):
 
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))
-def test_every_subcommand_has_help(command):
-    res = _cli(command, "--help")
+def test_every_subcommand_has_help(command, capsys):
+    """In this process (a fresh interpreter per command would spend seconds importing the same libraries);
+    the entry point in a fresh interpreter is tested below."""
+    from hil.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, "--help"])
+    assert exit_info.value.code in (0, None)
+    assert COMMANDS[command][1].split()[0] in capsys.readouterr().out
+
+
+def test_help_in_a_fresh_interpreter_lists_every_command():
+    res = _cli("--help")
     assert res.returncode == 0, res.stderr
-    assert COMMANDS[command][1].split()[0] in res.stdout
+    assert all(name in res.stdout for name in COMMANDS)
 
 
 @pytest.mark.parametrize("args", [("run", "--bogus"), ("bench", "nope"), ("frobnicate",), ("run", "--set")])
