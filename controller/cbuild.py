@@ -35,9 +35,15 @@ LIB_SUFFIX = ".dll" if sys.platform == "win32" else (".dylib" if sys.platform ==
 
 
 def cache_dir() -> Path:
-    """The build cache: ``$CARTPOLE_HIL_CACHE`` or ``~/.cache/cartpole-hil`` (shared with the FMU's)."""
-    env = os.environ.get("CARTPOLE_HIL_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "cartpole-hil"
+    """The build cache: ``$CARTPOLE_HIL_CACHE`` or ``~/.cache/cartpole-hil``, the FMU's (plant_fmu.cache): created
+    owner-only, refused (BuildError) when it belongs to another user, since the libraries in it are loaded."""
+    from plant_fmu.cache import cache_dir as shared_cache_dir
+    from plant_fmu.errors import FmuError
+
+    try:
+        return shared_cache_dir(create=True)
+    except FmuError as exc:
+        raise BuildError(str(exc)) from exc
 
 
 def precision_flags(precision: str) -> tuple[str, ...]:

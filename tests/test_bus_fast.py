@@ -2,6 +2,7 @@
 construction for stuff bits, autosar-e2e for the CRC-8; and a run with it gives the bytes of a run without."""
 from __future__ import annotations
 
+import os
 import random
 
 import numpy as np
@@ -96,3 +97,21 @@ def test_a_run_with_the_extension_gives_the_bytes_of_a_run_without(ext, monkeypa
     for key in ("frames_sent", "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions"):
         assert with_c.metrics[key] == without.metrics[key], key
     assert np.array_equal(with_c.trace["u_cmd"], without.trace["u_cmd"])
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="needs root to give a folder away")
+def test_a_cache_folder_of_another_user_is_never_loaded_from(monkeypatch, tmp_path):
+    """The shared libraries of the cache are loaded into the process: the C firmware's builder refuses a folder
+    another user owns, and the bus falls back to its Python versions, naming the folder."""
+    from controller import cbuild
+    from controller.errors import BuildError
+
+    foreign = tmp_path / "cache"
+    foreign.mkdir(mode=0o700)
+    os.chown(foreign, 1, 1)
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(foreign))
+    with pytest.raises(BuildError, match="belongs to another user"):
+        cbuild.build_library("double")
+    monkeypatch.setattr(fast, "_STATE", {})
+    assert fast.module() is None and "belongs to another user" in fast.unavailable_reason()
+    assert not list(foreign.iterdir())
