@@ -295,3 +295,17 @@ def test_text_valued_keys_are_plotted_on_named_ticks(tmp_path, grid):
     files = write_report(tmp_path, spec, pa.table(cols))
     assert all(f.is_file() and f.stat().st_size > 0 for f in files)
     assert "stabilized" in files[0].name and (tmp_path / "summary.md").read_text().count("| lqr |") >= 1
+
+
+@pytest.mark.slow
+def test_bench_sweep_measures_every_ratio_it_reports():
+    """`cartpole-hil bench sweep`, small: it runs to the end and prints each target's line with a number (the
+    figures themselves are for an idle machine, docs/sweeps.md, not for a test)."""
+    res = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "sweep", "--runs", "2", "--repeat", "1",
+                          "--sweep-rounds", "1", "--duration", "0.5"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = res.stdout.splitlines()
+    for target in ("(target <= 5)", "(target <= 8)", "(target >= 1.7)", "(target <= 20)"):
+        line = next(ln for ln in lines if target in ln)
+        assert any(ch.isdigit() for ch in line.split("ratio")[-1] if "ratio" in line) or "%" in line, line
+    assert any(ln.startswith("machine during the bench: host steal") for ln in lines)

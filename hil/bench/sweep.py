@@ -27,6 +27,8 @@ from plant_fmu.build import build_fmu
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeat", type=int, default=5, help="rounds of the single-run timings (best is kept; default 5)")
     p.add_argument("--runs", type=int, default=8, help="runs of each timed sweep (default 8)")
+    p.add_argument("--sweep-rounds", type=int, default=3,
+                   help="timed sweeps on 1 and on 2 workers (the best of each is kept; default 3)")
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds of each run (default 10)")
 
 
@@ -35,12 +37,12 @@ def run(args: argparse.Namespace) -> int:
     fmu = str(build_fmu())
     spec = parse_spec({"seeds": args.runs, "set": {"run.duration_s": args.duration}})
     sweep_runs = expand(spec)
-    sc = load_scenario(None, ["run.progress=false"])
+    sc = load_scenario(None, ["run.progress=false", f"run.duration_s={args.duration!r}"])
     with tempfile.TemporaryDirectory() as tmp:
         folders = itertools.count()
         run_scenario(sc, Path(tmp) / "warm")  # warm caches (design, FMU extraction, imports)
         jobs = {
-            "sim": lambda: fmpy.simulate_fmu(fmu, fmi_type="CoSimulation", stop_time=10.0, output_interval=1e-3,
+            "sim": lambda: fmpy.simulate_fmu(fmu, fmi_type="CoSimulation", stop_time=args.duration, output_interval=1e-3,
                                              start_values={"phi0": 0.3}),
             "rec": lambda: run_scenario(sc, Path(tmp) / f"rec{next(folders)}"),  # a fresh folder each time
             "sweep_run": lambda: execute_run(_payload(sweep_runs[0], None)),
@@ -54,20 +56,27 @@ def run(args: argparse.Namespace) -> int:
         rate, busy = {}, {}
         for n in (1, 2):
             with Engine(workers=n) as engine:
-                list(engine.map_unordered(execute_run, [_payload(r, None) for r in sweep_runs[:n]]))  # warm up
-                res = run_sweep(spec, Path(tmp) / f"sweep{n}", progress=False, engine=engine)
-            assert res.failed == 0, res.table.column("error").to_pylist()
-            rate[n] = res.table.num_rows / res.loop_wall_s
-            busy[n] = sum(res.table.column("task_time_s").to_pylist())  # inside execute_run, on the workers
+                # every worker warm (imports, its FMU instance, the caches of a first run), not just the first
+                # to take a task: client.run calls it once in each worker process
+                engine.client.run(execute_run, _payload(sweep_runs[0], None))
+                rate[n] = 0.0
+                for k in range(args.sweep_rounds):  # the best round: a busy spell of the host hits one round
+                    res = run_sweep(spec, Path(tmp) / f"sweep{n}-{k}", progress=False, engine=engine)
+                    assert res.failed == 0, res.table.column("error").to_pylist()
+                    if res.table.num_rows / res.loop_wall_s > rate[n]:
+                        rate[n] = res.table.num_rows / res.loop_wall_s
+                        busy[n] = sum(res.table.column("task_time_s").to_pylist())  # inside execute_run
     t_sim, t_rec, t_run = best["sim"], best["rec"], best["sweep_run"]
     # 1 worker: the sweep's wall time beyond the time its worker spent in the runs, in the same interval
     overhead = (args.runs / rate[1] - busy[1]) / busy[1]
-    print(f"simulate_fmu, 10 s at 1 ms (CS):               {t_sim * 1e3:8.1f} ms")
-    print(f"sweep run, default 10 s, lockstep, no files:    {t_run * 1e3:8.1f} ms   "
+    d = f"{args.duration:g} s"
+    print(f"simulate_fmu, {d} at 1 ms (CS):".ljust(48) + f"{t_sim * 1e3:8.1f} ms")
+    print(f"sweep run, default {d}, lockstep, no files:".ljust(48) + f"{t_run * 1e3:8.1f} ms   "
           f"ratio {t_run / t_sim:5.2f} x simulate_fmu (target <= 5)")
-    print(f"default run, 10 s, full recording:              {t_rec * 1e3:8.1f} ms   "
+    print(f"default run, {d}, full recording:".ljust(48) + f"{t_rec * 1e3:8.1f} ms   "
           f"ratio {t_rec / t_sim:5.2f} x simulate_fmu (target <= 8)")
-    print(f"sweep of {args.runs} runs of {args.duration:g} s, 1 worker:        {rate[1]:8.2f} runs/s")
+    print(f"sweep of {args.runs} runs of {args.duration:g} s, 1 worker:        {rate[1]:8.2f} runs/s   "
+          f"(best of {args.sweep_rounds} sweeps)")
     print(f"sweep of {args.runs} runs of {args.duration:g} s, 2 workers:       {rate[2]:8.2f} runs/s   "
           f"ratio {rate[2] / rate[1]:5.2f} x 1 worker (target >= 1.7)")
     print(f"sweep machinery per run (1 worker):            {(args.runs / rate[1] - busy[1]) / args.runs * 1e3:8.1f} ms   "
