@@ -425,7 +425,10 @@ class Engine:
         try:
             if self.scheduler is None:
                 self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                            dashboard_address=None, silence_logs=logging.ERROR)
+                                            # no dashboard; its HTTP server (health checks) on a free
+                                            # local port, not on 8787, which a real cluster may hold
+                                            dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
+                                            silence_logs=logging.ERROR)
                 self.client = Client(self.cluster)
             else:
                 self.client = Client(self.scheduler, timeout=10)

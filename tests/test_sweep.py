@@ -186,7 +186,8 @@ def test_a_killed_worker_is_retried_and_the_sweep_still_gives_every_row(tmp_path
 
     out = tmp_path / "sweep"
     killed: list[int] = []
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address="127.0.0.1:0") as cluster, \
             Client(cluster) as client:
         def killer() -> None:
             deadline = time.monotonic() + 120

@@ -26,7 +26,8 @@ from plant_fmu.build import build_fmu
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeat", type=int, default=5, help="rounds of the single-run timings (best is kept; default 5)")
-    p.add_argument("--runs", type=int, default=8, help="runs of each timed sweep (default 8)")
+    p.add_argument("--runs", type=int, default=16,
+                   help="runs of each timed sweep (default 16: with fewer, the last run on one worker while the other idles weighs on the 2-worker rate)")
     p.add_argument("--sweep-rounds", type=int, default=3,
                    help="timed sweeps on 1 and on 2 workers (the best of each is kept; default 3)")
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds of each run (default 10)")
@@ -53,14 +54,15 @@ def run(args: argparse.Namespace) -> int:
                 t0 = time.perf_counter()
                 job()
                 best[name] = min(best[name], time.perf_counter() - t0)
-        rate, busy = {}, {}
-        for n in (1, 2):
-            with Engine(workers=n) as engine:
+        rate, busy = {1: 0.0, 2: 0.0}, {}
+        with Engine(workers=1) as one, Engine(workers=2) as two:  # both up: their rounds interleave
+            engines = {1: one, 2: two}
+            for engine in engines.values():
                 # every worker warm (imports, its FMU instance, the caches of a first run), not just the first
                 # to take a task: client.run calls it once in each worker process
                 engine.client.run(execute_run, _payload(sweep_runs[0], None))
-                rate[n] = 0.0
-                for k in range(args.sweep_rounds):  # the best round: a busy spell of the host hits one round
+            for k in range(args.sweep_rounds):  # 1 worker, 2 workers, 1, 2, ...: the best round of each, so
+                for n, engine in engines.items():  # a slow spell of the host hits both alike
                     res = run_sweep(spec, Path(tmp) / f"sweep{n}-{k}", progress=False, engine=engine)
                     assert res.failed == 0, res.table.column("error").to_pylist()
                     if res.table.num_rows / res.loop_wall_s > rate[n]:
@@ -79,6 +81,9 @@ def run(args: argparse.Namespace) -> int:
           f"(best of {args.sweep_rounds} sweeps)")
     print(f"sweep of {args.runs} runs of {args.duration:g} s, 2 workers:       {rate[2]:8.2f} runs/s   "
           f"ratio {rate[2] / rate[1]:5.2f} x 1 worker (target >= 1.7)")
+    print(f"mean run time on a worker, in those sweeps:     {busy[1] / args.runs * 1e3:8.1f} ms alone, "
+          f"{busy[2] / args.runs * 1e3:.1f} ms two at a time; the 2 workers busy "
+          f"{100 * busy[2] / (2 * args.runs / rate[2]):.0f} % of the sweep's wall time")
     print(f"sweep machinery per run (1 worker):            {(args.runs / rate[1] - busy[1]) / args.runs * 1e3:8.1f} ms   "
           f"{100 * overhead:5.1f} % of the run (target <= 20)")
     steal1, wall1 = rt.cpu_steal_s(None), time.perf_counter()
