@@ -3,7 +3,9 @@ an interrupted sweep resumed."""
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -308,5 +310,6 @@ def test_bench_sweep_measures_every_ratio_it_reports():
     lines = res.stdout.splitlines()
     for target in ("(target <= 5)", "(target <= 8)", "(target >= 1.7)", "(target <= 20)"):
         line = next(ln for ln in lines if target in ln)
-        assert any(ch.isdigit() for ch in line.split("ratio")[-1] if "ratio" in line) or "%" in line, line
+        figure = re.search(r"(\d+\.\d+) (x|%) [^(]*\(target", line)  # "ratio  3.41 x simulate_fmu (target <= 5)"
+        assert figure and math.isfinite(float(figure.group(1))) and float(figure.group(1)) > 0, line
     assert any(ln.startswith("machine during the bench: host steal") for ln in lines)
