@@ -94,8 +94,20 @@ def _make_table(poly: int) -> tuple[int, ...]:
 _CRC8_TABLE = _make_table(0x1D)
 #: Two bytes a step: ``_CRC8_PAIRS[(crc << 8) ^ (a << 8 | b)]`` is ``_CRC8_TABLE[_CRC8_TABLE[crc ^ a] ^ b]``.
 _CRC8_PAIRS = bytes(_CRC8_TABLE[_CRC8_TABLE[i >> 8] ^ (i & 0xFF)] for i in range(1 << 16))
-#: The bytes after the CRC byte of a DLC-``n`` payload as big-endian pairs (a last odd byte is left to the caller).
-_PAIRS = tuple(struct.Struct(">" + "H" * (max(n - 1, 0) // 2)) for n in range(9))
+#: ``k`` big-endian byte pairs.
+_WORDS = tuple(struct.Struct(">" + "H" * k) for k in range(5))
+
+
+def crc8_register(crc: int, data: bytes, start: int) -> int:
+    """The Profile 1 CRC register ``crc`` continued over ``data[start:]`` (no final xor), two bytes a step: the
+    Python version of ``fastbus.crc8`` (bus.fast), which the codec calls where the extension is built."""
+    n = len(data) - start
+    pairs = _CRC8_PAIRS
+    for w in _WORDS[n >> 1].unpack_from(data, start):
+        crc = pairs[(crc << 8) ^ w]
+    if n & 1:
+        crc = _CRC8_TABLE[crc ^ data[-1]]
+    return crc
 
 
 def crc8_j1850(data: bytes, init: int = 0xFF, xorout: int = 0xFF) -> int:
@@ -110,13 +122,13 @@ def crc8_j1850(data: bytes, init: int = 0xFF, xorout: int = 0xFF) -> int:
     return crc ^ xorout
 
 
-def _c_crc8():
-    """``fastbus.crc8(crc, data, start)`` (bus.fast: the register continued over ``data[start:]`` in C), or None
-    where the extension is not available; the Python loops of the callers give the same register."""
+def _crc8_function():
+    """``fastbus.crc8`` (bus.fast: :func:`crc8_register` in C), or :func:`crc8_register` where the extension is
+    not available: the same register either way."""
     from bus import fast
 
     mod = fast.module()
-    return mod.crc8 if mod is not None else None
+    return mod.crc8 if mod is not None else crc8_register
 
 
 def p01_start_register(data_id: int, mode: int, counter: int) -> int:
@@ -371,8 +383,7 @@ class _Tx:
         # mode NIBBLE sends the low nibble of the data ID's high byte in bits 12..15
         self._nibble = ((msg.data_id >> 8) & 0x0F) << 12 if msg.data_id_mode == E2E_P01_DATAID_NIBBLE else 0
         self._dlc = msg.dlc
-        self._pairs, self._odd = _PAIRS[msg.dlc], msg.dlc > 1 and msg.dlc % 2 == 0  # bytes 1.. in pairs, a last one
-        self._crc8 = _c_crc8()  # the same register in C (bus.fast), or None
+        self._crc8 = _crc8_function()
         self._f = {name: _Field(s) for name, s in msg.signals.items()}
 
     def reset(self) -> None:
@@ -406,15 +417,7 @@ class _Tx:
         self.counter = counter + 1 if counter < E2E_P01_MAXCOUNTER else 0
         crc = self._start[counter]
         raw = body.to_bytes(self._dlc, "little")
-        crc8 = self._crc8
-        if crc8 is not None:
-            crc = crc8(crc, raw, 1)
-        else:
-            pairs = _CRC8_PAIRS
-            for w in self._pairs.unpack_from(raw, 1):
-                crc = pairs[(crc << 8) ^ w]
-            if self._odd:
-                crc = _CRC8_TABLE[crc ^ raw[-1]]
+        crc = self._crc8(crc, raw, 1)
         return (body | crc).to_bytes(self._dlc, "little")
 
 
@@ -437,8 +440,7 @@ class P01Receiver:
         self._nibble_mask = 0xF0 if nibble else 0
         self._nibble = ((msg.data_id >> 8) & 0x0F) << 4 if nibble else 0
         self._dlc = msg.dlc
-        self._pairs, self._odd = _PAIRS[msg.dlc], msg.dlc > 1 and msg.dlc % 2 == 0  # bytes 1.. in pairs, a last one
-        self._crc8 = _c_crc8()  # the same register in C (bus.fast), or None
+        self._crc8 = _crc8_function()
         self._f = {name: _Field(s) for name, s in msg.signals.items()}
         #: Check calls and refused frames, indexed by status (``counts[RX_OK]`` frames with status OK).
         self.counts = [0] * len(RX_STATUS_NAMES)
@@ -489,15 +491,7 @@ class P01Receiver:
         b1 = data[1]
         received = b1 & 0x0F
         crc = self._start[received]
-        crc8 = self._crc8
-        if crc8 is not None:
-            crc = crc8(crc, data, 1)
-        else:
-            pairs = _CRC8_PAIRS
-            for w in self._pairs.unpack_from(data, 1):
-                crc = pairs[(crc << 8) ^ w]
-            if self._odd:
-                crc = _CRC8_TABLE[crc ^ data[-1]]
+        crc = self._crc8(crc, data, 1)
         if crc != data[0] or (b1 & self._nibble_mask) != self._nibble or received > E2E_P01_MAXCOUNTER:
             status = E2E_P01STATUS_WRONGCRC  # counter 15 is never sent: refused with the CRC failures
         elif self.wait_for_first_data:

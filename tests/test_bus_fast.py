@@ -52,16 +52,20 @@ def test_stuff_bits_equal_the_python_tables_and_take_any_buffer(ext):
     assert ext.stuff_bits(0x123, bytearray(b"\x00\xff")) == ext.stuff_bits(0x123, memoryview(b"\x00\xff"))
 
 
-def test_crc8_continues_the_register_as_autosar_does(ext):
+@pytest.mark.parametrize("version", ["c", "python"])
+def test_crc8_continues_the_register_as_autosar_does(ext, version):
     """autosar-e2e's Crc_CalculateCRC8 XORs 0xFF in and out; continuing a raw register R over data is
-    calculate_crc8(data, R ^ 0xFF, first_call=False) ^ 0xFF."""
+    calculate_crc8(data, R ^ 0xFF, first_call=False) ^ 0xFF. The extension's and the Python version alike."""
+    from bus.codec import crc8_register
+
+    crc8 = ext.crc8 if version == "c" else crc8_register
     rng = random.Random(11)
     for _ in range(5000):
         data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 9)))
         start = rng.randrange(len(data) + 1)
         register = rng.randrange(256)
         expected = calculate_crc8(data[start:], register ^ 0xFF, False) ^ 0xFF if start < len(data) else register
-        assert ext.crc8(register, data, start) == expected
+        assert crc8(register, data, start) == expected
 
 
 @pytest.mark.parametrize("call", [
