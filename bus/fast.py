@@ -16,17 +16,28 @@ import platform
 import sys
 import sysconfig
 import tempfile
+import warnings
 from pathlib import Path
 from types import ModuleType
 
+from bus.errors import ConfigError
+
 SOURCE = Path(__file__).resolve().parent / "c" / "fastbus.c"
+MODULE = "bus._fastbus"  # its PyInit__fastbus; loaded from the cache, not from the package
 FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror", "-fno-strict-aliasing")
 _STATE: dict[str, object] = {}
 
 
 def disabled() -> bool:
-    """``CARTPOLE_HIL_PURE_PYTHON=1``: the Python versions only (to compare, or to debug them)."""
-    return os.environ.get("CARTPOLE_HIL_PURE_PYTHON", "").strip() not in ("", "0")
+    """``CARTPOLE_HIL_PURE_PYTHON=1`` (or true, yes, on): the Python versions only (to compare, or to debug
+    them); empty, 0, false, no or off leave the extension on."""
+    value = os.environ.get("CARTPOLE_HIL_PURE_PYTHON", "").strip().lower()
+    if value in ("", "0", "false", "no", "off"):
+        return False
+    if value in ("1", "true", "yes", "on"):
+        return True
+    raise ConfigError(f"environment variable CARTPOLE_HIL_PURE_PYTHON must be 1 or 0 (true/false, yes/no, "
+                      f"on/off), got {value!r}")
 
 
 def _suffix() -> str:
@@ -41,7 +52,7 @@ def module_path() -> Path:
     h.update(" ".join(FLAGS).encode())
     h.update(f"{sys.platform} {platform.machine()} {sys.implementation.cache_tag} {_suffix()}".encode())
     h.update(SOURCE.read_bytes())
-    return cache_dir() / f"fastbus-{h.hexdigest()[:16]}{_suffix()}"
+    return cache_dir() / f"_fastbus-{h.hexdigest()[:16]}{_suffix()}"
 
 
 def build(*, force: bool = False) -> Path:
@@ -61,7 +72,6 @@ def build(*, force: bool = False) -> Path:
     if not (Path(include) / "Python.h").is_file():
         raise BuildError(f"the bus extension cannot be built: no Python.h in {include!r} (install the Python "
                          f"development headers)")
-    lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="cartpole-fastbus-", dir=lib.parent) as tmp:
         out = Path(tmp) / lib.name
         run_compiler([*cc, *FLAGS, "-I", include, str(SOURCE), "-o", str(out)], "bus extension")
@@ -84,15 +94,22 @@ def module() -> ModuleType | None:
     else:
         try:
             path = build()
-            loader = importlib.machinery.ExtensionFileLoader("fastbus", str(path))
-            spec = importlib.util.spec_from_file_location("fastbus", str(path), loader=loader)
+            loader = importlib.machinery.ExtensionFileLoader(MODULE, str(path))
+            spec = importlib.util.spec_from_file_location(MODULE, str(path), loader=loader)
             assert spec is not None
             mod = importlib.util.module_from_spec(spec)
             loader.exec_module(mod)
-        except Exception as exc:  # the Python versions do the same work, slower
+        except Exception as exc:  # the Python versions do the same work, slower: said once, and in provenance
             mod, reason = None, f"{type(exc).__name__}: {exc}"
+            warnings.warn(f"the bus model's C extension is not available ({reason}); its Python versions run "
+                          f"instead, the same results, about a sixth slower", RuntimeWarning, stacklevel=2)
     _STATE["module"], _STATE["reason"] = mod, reason
     return mod
+
+
+def description() -> str:
+    """What runs the per-frame integer work, for provenance: the extension, or the Python versions and why."""
+    return "C extension (bus/c/fastbus.c)" if module() is not None else f"Python ({unavailable_reason()})"
 
 
 def unavailable_reason() -> str | None:

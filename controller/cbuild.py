@@ -112,12 +112,11 @@ def build_library(precision: str = "double", *, force: bool = False, name: str =
             return lib
         reason = f"the cached C firmware {str(lib)!r} does not match its SHA-256"
     else:
-        reason = f"the C firmware is not built yet (cache {str(cache_dir())!r})"
+        reason = f"the C firmware is not built yet (cache {str(lib.parent)!r})"
     cc = compiler()
     if cc is None:
         name = (shlex.split(os.environ.get("CC", "").strip()) or ["cc"])[0]
         raise BuildError(f"{reason} and no C compiler was found: {name!r} is not on PATH (install one or set $CC)")
-    lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="cartpole-cfw-", dir=lib.parent) as tmp:
         out = Path(tmp) / lib.name
         sources = [str(SOURCE_DIR / n) for n in CORE_SOURCES] + [str(p) for p in extra_sources]

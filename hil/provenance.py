@@ -1,4 +1,5 @@
-"""What a run was made with: package versions, the FMU's sha256 and the gains' hash (metrics.json, scenario.toml).
+"""What a run was made with: package versions, the FMU's sha256, the gains' hash and whether the bus model's C
+extension ran (metrics.json, scenario.toml).
 
 Two runs with the same scenario, seed and provenance give a byte-identical trace.csv; a difference here is the
 first thing to look at when they do not.
@@ -16,7 +17,8 @@ from typing import Any, Mapping
 from plant_fmu.cache import sha256_file
 
 # The distributions whose version can change a run's numbers or files (clarabel: cvxpy's LMI solver).
-PACKAGES = ("cartpole-hil", "python-can", "cantools", "fmpy", "cvxpy", "clarabel", "numpy", "scipy", "rerun-sdk")
+PACKAGES = ("cartpole-hil", "python-can", "cantools", "fmpy", "cvxpy", "clarabel", "numpy", "scipy", "rerun-sdk",
+            "pyarrow")
 
 
 @functools.lru_cache(maxsize=1)
@@ -44,8 +46,12 @@ def _fmu_hash(path: str, mtime_ns: int, size: int) -> str:
 def provenance(fmu_path: Path, gains: Mapping[str, Any]) -> dict[str, Any]:
     """The ``provenance`` entry of metrics.json."""
     st = Path(fmu_path).stat()
+    from bus import fast
+
     return {"versions": package_versions(), "fmu_sha256": _fmu_hash(str(fmu_path), st.st_mtime_ns, st.st_size),
-            "gains_sha256": gains_hash(gains)}
+            "gains_sha256": gains_hash(gains),
+            # the stuff bits and E2E CRC: the C extension or the Python versions (the same results either way)
+            "bus_extension": fast.description()}
 
 
 def toml_header(prov: Mapping[str, Any]) -> str:

@@ -1,7 +1,8 @@
 """The build cache shared by the FMU builder, the controller design and the C firmware build.
 
 ``$CARTPOLE_HIL_CACHE`` or ``~/.cache/cartpole-hil``. The folder is created owner-only (0700), since it holds
-shared libraries that are loaded into the process; a folder that belongs to another user is refused.
+shared libraries that are loaded into the process; a folder that belongs to another user, or that its group or
+others may write, is refused.
 """
 from __future__ import annotations
 
@@ -25,6 +26,9 @@ def cache_dir(create: bool = False) -> Path:
         if hasattr(os, "getuid") and st.st_uid != os.getuid():
             raise FmuError(f"the build cache {path} belongs to another user (uid {st.st_uid}); "
                            f"set CARTPOLE_HIL_CACHE to a folder of your own")
+        if st.st_mode & 0o022:  # others could put a library of their own in it
+            raise FmuError(f"the build cache {path} is writable by its group or by others (mode "
+                           f"{st.st_mode & 0o777:03o}); make it owner-only (chmod 700) or set CARTPOLE_HIL_CACHE")
     return path
 
 

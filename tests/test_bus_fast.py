@@ -49,7 +49,8 @@ def test_stuff_bits_equal_the_python_tables_and_take_any_buffer(ext):
     rng = random.Random(7)
     for can_id, data in _payloads(rng, 20000):
         assert ext.stuff_bits(can_id, data) == _stuff_bits(can_id, data), (hex(can_id), data.hex())
-    assert ext.stuff_bits(0x123, bytearray(b"\x00\xff")) == ext.stuff_bits(0x123, memoryview(b"\x00\xff"))
+    for data in (bytearray(b"\x00\xff\x00"), memoryview(b"\xff\xff\x00\x00")):  # what Message.data may be
+        assert ext.stuff_bits(0x0F0, data) == _stuff_bits(0x0F0, bytes(data))
 
 
 @pytest.mark.parametrize("version", ["c", "python"])
@@ -68,12 +69,13 @@ def test_crc8_continues_the_register_as_autosar_does(ext, version):
         assert crc8(register, data, start) == expected
 
 
-@pytest.mark.parametrize("call", [
-    lambda m: m.stuff_bits(0x800, b""), lambda m: m.stuff_bits(-1, b""), lambda m: m.stuff_bits(1, bytes(9)),
-    lambda m: m.crc8(256, b"\x00", 0), lambda m: m.crc8(0, b"\x00", 2), lambda m: m.crc8(0, b"\x00", -1),
+@pytest.mark.parametrize("call, message", [
+    (lambda m: m.stuff_bits(0x800, b""), "got 2048 and 0"), (lambda m: m.stuff_bits(-1, b""), "got -1 and 0"),
+    (lambda m: m.stuff_bits(1, bytes(9)), "got 1 and 9"), (lambda m: m.crc8(256, b"\x00", 0), "got 256 and 0"),
+    (lambda m: m.crc8(0, b"\x00", 2), "start 0..1, got 0 and 2"), (lambda m: m.crc8(0, b"\x00", -1), "got 0 and -1"),
 ])
-def test_out_of_range_arguments_are_refused(ext, call):
-    with pytest.raises(ValueError):
+def test_out_of_range_arguments_are_refused_with_their_values(ext, call, message):
+    with pytest.raises(ValueError, match=message):
         call(ext)
 
 
@@ -81,11 +83,45 @@ def test_without_a_compiler_the_python_versions_run(monkeypatch, tmp_path):
     monkeypatch.setattr(fast, "_STATE", {})
     monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))  # nothing cached here
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    assert fast.module() is None
-    assert "no C compiler" in fast.unavailable_reason()
+    with pytest.warns(RuntimeWarning, match="no C compiler"):  # said once: the run is slower than it need be
+        assert fast.module() is None
+    assert "no C compiler" in fast.unavailable_reason() and "no C compiler" in fast.description()
     monkeypatch.setattr(fast, "_STATE", {})
     monkeypatch.setenv("CARTPOLE_HIL_PURE_PYTHON", "1")
     assert fast.module() is None and "CARTPOLE_HIL_PURE_PYTHON" in fast.unavailable_reason()
+
+
+@pytest.mark.parametrize("value, off", [("", False), ("0", False), ("false", False), ("No", False), ("1", True),
+                                        ("true", True), ("on", True)])
+def test_the_pure_python_switch_reads_its_value(monkeypatch, value, off):
+    monkeypatch.setenv("CARTPOLE_HIL_PURE_PYTHON", value)
+    assert fast.disabled() is off
+
+
+def test_a_pure_python_switch_of_another_value_is_refused_by_name(monkeypatch):
+    from bus.errors import ConfigError
+
+    monkeypatch.setattr(fast, "_STATE", {})
+    monkeypatch.setenv("CARTPOLE_HIL_PURE_PYTHON", "maybe")
+    with pytest.raises(ConfigError, match="CARTPOLE_HIL_PURE_PYTHON.*'maybe'"):
+        fast.module()
+
+
+def test_a_cache_folder_others_may_write_is_refused(monkeypatch, tmp_path):
+    from controller import cbuild
+    from controller.errors import BuildError
+
+    shared = tmp_path / "cache"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(shared))
+    with pytest.raises(BuildError, match="writable by its group or by others"):
+        cbuild.build_library("double")
+    monkeypatch.setattr(fast, "_STATE", {})
+    with pytest.warns(RuntimeWarning):
+        assert fast.module() is None
+    assert "writable by its group or by others" in fast.unavailable_reason()
+    assert not list(shared.iterdir())
 
 
 @pytest.mark.parametrize("name", [None, "hard"])
@@ -100,6 +136,7 @@ def test_a_run_with_the_extension_gives_the_bytes_of_a_run_without(ext, monkeypa
         assert (tmp_path / "c" / f).read_bytes() == (tmp_path / "py" / f).read_bytes(), f
     for key in ("frames_sent", "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions"):
         assert with_c.metrics[key] == without.metrics[key], key
+    assert with_c.metrics["provenance"]["bus_extension"].startswith("C extension")
     assert np.array_equal(with_c.trace["u_cmd"], without.trace["u_cmd"])
 
 
@@ -117,5 +154,7 @@ def test_a_cache_folder_of_another_user_is_never_loaded_from(monkeypatch, tmp_pa
     with pytest.raises(BuildError, match="belongs to another user"):
         cbuild.build_library("double")
     monkeypatch.setattr(fast, "_STATE", {})
-    assert fast.module() is None and "belongs to another user" in fast.unavailable_reason()
+    with pytest.warns(RuntimeWarning):
+        assert fast.module() is None
+    assert "belongs to another user" in fast.unavailable_reason()
     assert not list(foreign.iterdir())

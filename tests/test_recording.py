@@ -217,3 +217,12 @@ def test_trace_csv_reads_back_every_double_exactly_with_the_csv_module(tmp_path)
         back = np.array([float(r[i]) for r in rows[1:]])
         same = (back.view(np.int64) == arrays[name].view(np.int64)) | (np.isnan(back) & np.isnan(arrays[name]))
         assert same.all(), [(rows[1 + j][i], arrays[name][j]) for j in np.flatnonzero(~same)[:3]]
+
+
+def test_a_trace_of_no_rows_is_its_header(tmp_path):
+    """An interrupted run before its first tick: trace.csv is the header line alone, and reads back empty."""
+    from hil.recorder import write_trace
+
+    write_trace(tmp_path / "trace.csv", {name: np.array([]) for name in TRACE_COLUMNS})
+    assert (tmp_path / "trace.csv").read_text() == ",".join(TRACE_COLUMNS) + "\n"
+    assert all(v.size == 0 for v in read_trace(tmp_path / "trace.csv").values())

@@ -189,7 +189,7 @@ def test_a_killed_worker_is_retried_and_the_sweep_still_gives_every_row(tmp_path
     out = tmp_path / "sweep"
     killed: list[int] = []
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address="127.0.0.1:0") as cluster, \
+                      dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False}) as cluster, \
             Client(cluster) as client:
         def killer() -> None:
             deadline = time.monotonic() + 120
@@ -310,6 +310,6 @@ def test_bench_sweep_measures_every_ratio_it_reports():
     lines = res.stdout.splitlines()
     for target in ("(target <= 5)", "(target <= 8)", "(target >= 1.7)", "(target <= 20)"):
         line = next(ln for ln in lines if target in ln)
-        figure = re.search(r"(\d+\.\d+) (x|%) [^(]*\(target", line)  # "ratio  3.41 x simulate_fmu (target <= 5)"
+        figure = re.search(r"(-?\d+\.\d+) (x|%) [^(]*\(target", line)  # "ratio  3.41 x simulate_fmu (target <= 5)"
         assert figure and math.isfinite(float(figure.group(1))) and float(figure.group(1)) > 0, line
     assert any(ln.startswith("machine during the bench: host steal") for ln in lines)

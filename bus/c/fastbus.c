@@ -61,7 +61,7 @@ static PyObject *stuff_bits(PyObject *self, PyObject *const *args, Py_ssize_t na
         return NULL;
     if (can_id < 0 || can_id > 0x7FF || buf.len > 8) {
         PyBuffer_Release(&buf);
-        PyErr_Format(PyExc_ValueError, "stuff_bits: an 11-bit identifier and at most 8 bytes, got 0x%lx and %zd",
+        PyErr_Format(PyExc_ValueError, "stuff_bits: an 11-bit identifier and at most 8 bytes, got %ld and %zd",
                      can_id, buf.len);
         return NULL;
     }
@@ -122,9 +122,10 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "fastbus", NULL, -1, methods, NULL, NULL, NULL, NULL};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "bus._fastbus", NULL, -1, methods, NULL, NULL, NULL,
+                                     NULL};
 
-PyMODINIT_FUNC PyInit_fastbus(void) {
+PyMODINIT_FUNC PyInit__fastbus(void) {
     for (unsigned i = 0; i < 256; ++i) {
         unsigned c = i;
         for (int b = 0; b < 8; ++b)

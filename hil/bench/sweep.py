@@ -59,8 +59,12 @@ def run(args: argparse.Namespace) -> int:
             engines = {1: one, 2: two}
             for engine in engines.values():
                 # every worker warm (imports, its FMU instance, the caches of a first run), not just the first
-                # to take a task: client.run calls it once in each worker process
-                engine.client.run(execute_run, _payload(sweep_runs[0], None))
+                # to take a task: one run pinned to each worker
+                client = engine.client
+                warm = [client.submit(execute_run, _payload(sweep_runs[0], None), workers=[address], pure=False)
+                        for address in client.scheduler_info(n_workers=-1)["workers"]]
+                errors = [row["error"] for row in client.gather(warm) if row["error"] is not None]
+                assert not errors, errors
             for k in range(args.sweep_rounds):  # 1 worker, 2 workers, 1, 2, ...: the best round of each, so
                 for n, engine in engines.items():  # a slow spell of the host hits both alike
                     res = run_sweep(spec, Path(tmp) / f"sweep{n}-{k}", progress=False, engine=engine)
