@@ -548,8 +548,11 @@ class Results:
         self.out, self.schema = out, schema
         self.csv_path, self.parquet_path = out / "results.csv", out / "results.parquet"
         self.rows: list[dict[str, Any]] = []
+        self._rewrite = False  # resumed from a results.csv with other columns (another version's metrics)
         if resume and self.csv_path.exists():
-            self.rows = read_results(self.csv_path, schema).to_pylist()
+            table = read_results(self.csv_path, schema)
+            self.rows = [{name: row.get(name) for name in schema.names} for row in table.to_pylist()]
+            self._rewrite = table.column_names != schema.names and self.csv_path.stat().st_size > 0
         elif self.csv_path.exists():
             raise ConfigError(f"--out {out} already holds a sweep (pass --resume to run only its missing rows)")
         self._file = None
@@ -560,6 +563,10 @@ class Results:
         return {r["hash"] for r in self.rows}
 
     def __enter__(self) -> "Results":
+        if self._rewrite:  # the rows kept, in this sweep's columns (new ones empty), before any line is appended
+            tmp = self.csv_path.with_suffix(".csv.tmp")
+            pacsv.write_csv(self.table(), tmp)
+            os.replace(tmp, self.csv_path)
         fresh = not self.csv_path.exists() or self.csv_path.stat().st_size == 0
         self._file = open(self.csv_path, "a", newline="")
         if fresh:

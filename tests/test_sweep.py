@@ -152,6 +152,30 @@ def test_results_are_kept_as_they_come_and_resume_keeps_them(tmp_path):
     assert pq.read_table(tmp_path / "results.parquet").to_pylist() == rows
 
 
+
+def test_resume_from_results_with_other_columns_keeps_the_rows_in_the_new_columns(tmp_path):
+    """A results.csv of another version (a metric less, one that is gone): resumed, its rows are kept under this
+    sweep's columns (the new one empty) before any line is appended, so an interrupted resume still reads back."""
+    import csv
+
+    spec = parse_spec({"grid": {"bus.latency_s": [0.0, 0.001]}})
+    runs = expand(spec)
+    new = results_schema(spec, runs, {"stabilized": True, "frames_sent": 3})
+    old = results_schema(spec, runs, {"stabilized": True, "gone_metric": 1.5})
+    row = {"run": 0, "hash": runs[0].hash, "bus.latency_s": 0.0, "seed": runs[0].seed, "stabilized": True,
+           "gone_metric": 1.5, "error": None, "wall_time_s": 0.1, "task_time_s": 0.2}
+    with Results(tmp_path, old, resume=False) as res:
+        res.add(row)
+    with pytest.raises(KeyboardInterrupt), Results(tmp_path, new, resume=True) as res:
+        assert res.done == {runs[0].hash}
+        res.add({**row, "run": 1, "hash": runs[1].hash, "frames_sent": 7})
+        raise KeyboardInterrupt
+    with open(tmp_path / "results.csv", newline="") as f:
+        lines = list(csv.reader(f))
+    assert lines[0] == new.names and {len(ln) for ln in lines} == {len(new.names)} and len(lines) == 3
+    back = read_results(tmp_path / "results.csv", new).to_pylist()
+    assert [r["frames_sent"] for r in back] == [None, 7] and back[0]["stabilized"] is True
+
 def _metrics_equal(row: dict, metrics: dict) -> None:
     from hil.sweep import flatten_metrics
 
