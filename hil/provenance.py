@@ -45,9 +45,9 @@ def _fmu_hash(path: str, mtime_ns: int, size: int) -> str:
 
 def provenance(fmu_path: Path, gains: Mapping[str, Any]) -> dict[str, Any]:
     """The ``provenance`` entry of metrics.json."""
-    st = Path(fmu_path).stat()
     from bus import fast
 
+    st = Path(fmu_path).stat()
     return {"versions": package_versions(), "fmu_sha256": _fmu_hash(str(fmu_path), st.st_mtime_ns, st.st_size),
             "gains_sha256": gains_hash(gains),
             # the stuff bits and E2E CRC: the C extension or the Python versions (the same results either way)
