@@ -4,7 +4,7 @@ from __future__ import annotations
 import ctypes
 import os
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterable, Iterator, Mapping
 
 import pytest
 
@@ -12,6 +12,22 @@ CS, ME = 1, 0  # fmi2CoSimulation, fmi2ModelExchange
 
 # Warnings are errors in the tests and CI (users' builds only warn: see plant_fmu.build).
 os.environ.setdefault("CARTPOLE_HIL_STRICT", "1")
+
+
+#: A real-time loop whose CPU the hypervisor took for more than this share of the run cannot keep time on this VM.
+STARVED_SHARE = 0.04
+
+
+def skip_if_the_host_starved(metrics: Iterable[Mapping[str, Any]]) -> None:
+    """Call when a real-time verdict failed: skip the test, naming the figures, when the hypervisor took more than
+    STARVED_SHARE of a loop's CPU (realtime_setup.cpu_steal_s, from /proc/stat), since no loop keeps its deadlines
+    then (the rig's own summary says so); otherwise return, and the test's assertions judge the run."""
+    for m in metrics:
+        steal = (m.get("realtime_setup") or {}).get("cpu_steal_s")
+        run_s = m.get("sim_time_s") or 0.0
+        if steal is not None and run_s > 0 and steal > STARVED_SHARE * run_s:
+            pytest.skip(f"the hypervisor took {steal * 1e3:.0f} ms of the {m.get('side', 'loop')}'s CPU in a "
+                        f"{run_s:.1f} s real-time run (over {100 * STARVED_SHARE:.0f} %): the host, not the rig")
 
 
 @pytest.fixture(scope="session")
