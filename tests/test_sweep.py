@@ -213,15 +213,18 @@ def test_a_killed_worker_is_retried_and_the_sweep_still_gives_every_row(tmp_path
     out = tmp_path / "sweep"
     killed: list[int] = []
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False}) as cluster, \
-            Client(cluster) as client:
+                      dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False}) as cluster:
+        # the worker processes' ids, asked before the sweep: the killer thread then makes no Dask call (a second
+        # client used from another thread while the sweep's client waits is a Dask race of its own)
+        with Client(cluster) as client:
+            victim = next(iter(client.run(os.getpid).values()))
+
         def killer() -> None:
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
                 csv = out / "results.csv"
                 if csv.exists() and len(csv.read_text().splitlines()) >= 2:  # header and a first row
-                    pid = next(iter(client.run(os.getpid).values()))
-                    os.kill(pid, signal.SIGKILL)
+                    os.kill(victim, signal.SIGKILL)
                     killed.append(len(csv.read_text().splitlines()) - 1)
                     return
                 time.sleep(0.02)
