@@ -113,25 +113,10 @@ class CanLogWriter(can.Listener):
 
     def write(self, msg: can.Message) -> None:
         """Append one message (its ``timestamp``, ``is_rx`` and ``channel`` are written as they are)."""
-        if self._closed:
-            raise BusError(f"CAN log '{self.path}' is already closed")
-        if not self._started:
-            self._start()
-        if msg.timestamp < self.origin:
-            raise BusError(f"CAN log '{self.path}': frame at t={msg.timestamp!r} s is before the log's "
-                           f"origin {self.origin!r} s")
-        if msg.channel is not None and not isinstance(msg.channel, int):
-            # a bus's channel name ("vcan0", a virtual channel): the log numbers its one channel itself, and
-            # python-can's writers would parse the name for every frame
-            msg.channel = None
-        if isinstance(msg, BusStateChange):
-            self._state_change(msg)
-            return
-        self._writer.on_message_received(msg)
-        self.frames += 1
+        CanLogWriter.write_many(self, [msg])  # this class's, not a subclass's (which may wrap write itself)
 
     def write_many(self, msgs: list[can.Message]) -> None:
-        """Append messages in order: the same as :meth:`write` for each, with the checks and the BLF writer's
+        """Append messages in order (what :meth:`write` does for one), with the checks and the BLF writer's
         dispatch in one loop (the channel model hands its log a batch at a time)."""
         if self._closed:
             raise BusError(f"CAN log '{self.path}' is already closed")
@@ -146,7 +131,9 @@ class CanLogWriter(can.Listener):
                                    f"origin {origin!r} s")
                 channel = msg.channel
                 if channel is not None and not isinstance(channel, int):
-                    msg.channel = None  # as write() does
+                    # a bus's channel name ("vcan0", a virtual channel): the log numbers its one channel
+                    # itself, and python-can's writers would parse the name for every frame
+                    msg.channel = None
                 if blf and not msg.is_error_frame and not msg.is_fd and not isinstance(msg, BusStateChange):
                     frames.append(msg)
                     continue
@@ -282,24 +269,9 @@ class _BlfWriter(can.BLFWriter):
 
     def _add_can_message(self, msg: can.Message) -> None:
         """A classical data or remote frame as python-can's ``on_message_received`` and ``_add_object`` write it
-        (CAN_MESSAGE: object header, its V1 time header and the frame, 48 bytes, no padding), in one pack; uses
-        the writer's private buffer members (python-can 4.6) as ``_add_object`` does."""
-        timestamp = msg.timestamp
-        if self.start_timestamp is None:
-            self.start_timestamp = int(timestamp * 1000) / 1000
-        self.stop_timestamp = timestamp
-        ns = int((timestamp - self.start_timestamp) * 1e9)
-        flags = _BLF_REMOTE_FLAG if msg.is_remote_frame else 0
-        if not msg.is_rx:
-            flags |= _BLF_DIR
-        self._buffer.append(_BLF_CAN_MESSAGE.pack(
-            b"LOBJ", _BLF_OBJ_HEADER_SIZE, 1, _BLF_CAN_MESSAGE.size, _BLF_CAN_MESSAGE_TYPE, _BLF_TIME_ONE_NANS, 0, 0,
-            ns if ns > 0 else 0, self.channel if msg.channel is None else msg.channel + 1, flags, msg.dlc,
-            msg.arbitration_id | (_BLF_CAN_MSG_EXT if msg.is_extended_id else 0), bytes(msg.data)))
-        self._buffer_size += _BLF_CAN_MESSAGE.size
-        self.object_count += 1
-        if self._buffer_size >= self.max_container_size:
-            self._flush()
+        (CAN_MESSAGE: object header, its V1 time header and the frame, 48 bytes, no padding): the batch of one
+        of :meth:`add_can_messages`."""
+        self.add_can_messages([msg])
 
 
 def _check_origin(origin: object) -> None:
