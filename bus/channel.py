@@ -435,19 +435,16 @@ class Channel:
             return
         self._seq = seq = self._seq + 1
         can_id, data = msg.arbitration_id, msg.data
-        c_stuff = self._c_stuff
-        if c_stuff is not None and 0 <= can_id <= 0x7FF and len(data) <= 8:  # frame_bits, in C (bus.fast)
-            bits = 34 + 8 * len(data) + c_stuff(can_id, data) + TAIL_BITS + IFS_BITS
-        elif (bits := self._bits_cache.get(key := (can_id, bytes(data)))) is None:
+        n = len(data)
+        if not (0 <= can_id <= 0x7FF and n <= 8):
+            bits = frame_bits(can_id, data)  # raises the BusError that names the field
+        elif self._c_stuff is not None:  # frame_bits, its argument check and sum inline; stuff bits in C
+            bits = 34 + 8 * n + self._c_stuff(can_id, data) + TAIL_BITS + IFS_BITS
+        elif (bits := self._bits_cache.get(key := (can_id, bytes(data)))) is None:  # in Python, cached
             cache = self._bits_cache
             if len(cache) >= 4096:
                 cache.clear()
-            n = len(data)
-            if 0 <= can_id <= 0x7FF and n <= 8:  # frame_bits, its argument check and sum inline
-                bits = 34 + 8 * n + _stuff_bits(can_id, data) + TAIL_BITS + IFS_BITS
-            else:
-                bits = frame_bits(can_id, data)  # raises the BusError that names the field
-            cache[key] = bits
+            bits = cache[key] = 34 + 8 * n + _stuff_bits(can_id, data) + TAIL_BITS + IFS_BITS
         f = _Frame(msg, sender, t, (can_id << 40) | seq, bits)  # arbitration: lowest ID, then first submitted
         # the frame's fate, drawn in a fixed order
         if self._jitter_only:  # the block below for jitter alone: one draw
