@@ -71,8 +71,8 @@ import can
 from can.interfaces.virtual import VirtualBus
 from can.interfaces.virtual import channels_lock as virtual_channels_lock
 
-from bus.timing import IFS_BITS, TAIL_BITS, _stuff_bits, frame_bits
 from bus.errors import BusError, ConfigError
+from bus.timing import IFS_BITS, TAIL_BITS, _stuff_bits, frame_bits
 
 #: Failed attempts drawn when a frame is submitted: from TEC 0, the 32nd error puts its node bus-off.
 MAX_ATTEMPTS = 32
@@ -405,7 +405,7 @@ class Channel:
         written every ``batch`` events (:data:`LOG_BATCH`; :data:`REALTIME_LOG_BATCH` on a wall-clock loop).
 
         A log with a ``write_many(messages)`` method (:class:`bus.canlog.CanLogWriter`,
-        :class:`hil.writer.LogWriterProcess`) gets each batch in one call; any other listener one
+        :class:`hil.realtime.writer.LogWriterProcess`) gets each batch in one call; any other listener one
         ``on_message_received`` call per message."""
         self.log = log
         self._log_node = getattr(log, "node", "controller")

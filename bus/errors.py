@@ -1,4 +1,4 @@
-"""The bus package's exceptions (the application maps them to messages; see hil.cli)."""
+"""The bus package's exceptions (the application maps them to messages; see hil.cli.main)."""
 
 
 class BusError(Exception):

@@ -1,4 +1,4 @@
-"""The controller package's exceptions (the application maps them to messages; see hil.cli)."""
+"""The controller package's exceptions (the application maps them to messages; see hil.cli.main)."""
 
 
 class ControllerError(Exception):

@@ -17,8 +17,8 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from controller import observers as obs
-from controller.laws import OBSERVER_INITS, OBSERVERS, check_choice, make_law
 from controller.errors import ConfigError
+from controller.laws import OBSERVER_INITS, OBSERVERS, check_choice, make_law
 from plant_fmu import reference
 
 CART_VELOCITIES = ("exact", "hoicd")
@@ -37,7 +37,7 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
     gains : a gains document; default ``cached_design()`` for `params`.
     d_fn : disturbance force d(t) in N (added by the reference plant); None for none.
     d_hold_s : hold time of a piecewise-constant `d_fn` (constant on [k h, (k+1) h)); default
-        ``d_fn.sample_s`` when it has one (hil.disturbance.HeldSignal), else `d_fn` is taken as continuous.
+        ``d_fn.sample_s`` when it has one (hil.rig.disturbance.HeldSignal), else `d_fn` is taken as continuous.
     params : PlantParams of the simulated plant (default the paper's values).
     observer_init : "zero" (the paper: xh = 0) or "measured" (xh1 = phi0, the rest 0); also the start of the
         cart-velocity differentiator (xh1 = x0).

@@ -1,4 +1,4 @@
-"""The plant package's exceptions (the application maps them to messages; see hil.cli)."""
+"""The plant package's exceptions (the application maps them to messages; see hil.cli.main)."""
 
 
 class PlantError(Exception):

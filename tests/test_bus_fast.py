@@ -12,8 +12,8 @@ from test_bus_timing import _reference_frame
 
 from bus import fast
 from bus.timing import _stuff_bits
-from hil.master import run_scenario
-from hil.scenario import load_scenario
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 
 @pytest.fixture(scope="module")

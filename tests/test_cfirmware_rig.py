@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from controller.laws import LAWS, OBSERVERS
-from hil.master import run_scenario
-from hil.recorder import read_trace
-from hil.scenario import load_scenario
+from hil.outputs.recorder import read_trace
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 
 def _run(fmu_path, out, scenario, firmware, *overrides):

@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from hil.cli import COMMANDS
+from hil.cli.main import COMMANDS
 
 
 def _cli(*args):
@@ -15,7 +15,7 @@ def _cli(*args):
 def test_every_subcommand_has_help(command, capsys):
     """In this process (a fresh interpreter per command would spend seconds importing the same libraries);
     the entry point in a fresh interpreter is tested below."""
-    from hil.cli import main
+    from hil.cli.main import main
 
     with pytest.raises(SystemExit) as exit_info:
         main([command, "--help"])
@@ -56,7 +56,7 @@ def test_bad_input_is_exit_2_before_anything_is_written(tmp_path):
 
 
 def test_run_list_shows_every_key_with_its_range():
-    from hil.scenario import SCHEMA
+    from hil.rig.scenario import SCHEMA
 
     res = _cli("run", "--list")
     assert res.returncode == 0

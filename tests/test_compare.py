@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from hil.compare import divergence
-from hil.master import run_scenario
-from hil.recorder import TRACE_COLUMNS, read_trace
-from hil.scenario import load_scenario
+from hil.outputs.compare import divergence
+from hil.outputs.recorder import TRACE_COLUMNS, read_trace
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 
 def _cli(*args):

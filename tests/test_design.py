@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 
 from controller import fuzzy
-from controller.design import (DesignConfig, cached_design, check_pdc_solution, design, load_gains, save_gains,
-                               validate_gains)
+from controller.design import (
+    DesignConfig,
+    cached_design,
+    check_pdc_solution,
+    design,
+    load_gains,
+    save_gains,
+    validate_gains,
+)
 from controller.errors import ConfigError, DesignError
 from plant_fmu.reference import PlantParams, derivatives
 
@@ -237,9 +244,9 @@ def test_design_command_writes_the_gains_the_rig_uses(tmp_path) -> None:
     default scenario with the same gains."""
     import json
 
-    from hil.cli import main
-    from hil.wiring import gains_for
-    from hil.scenario import load_scenario
+    from hil.cli.main import main
+    from hil.rig.scenario import load_scenario
+    from hil.rig.wiring import gains_for
 
     assert main(["design", "--out", str(tmp_path / "gains.json")]) == 0
     written = json.loads((tmp_path / "gains.json").read_text())

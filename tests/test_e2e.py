@@ -13,15 +13,35 @@ from e2e.p01 import e2e_p01_check, e2e_p01_protect
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bus.codec import (E2E_P01_DATAID_ALT, E2E_P01_DATAID_BOTH, E2E_P01_DATAID_LOW, E2E_P01_DATAID_NIBBLE,
-                       E2E_P01STATUS_INITIAL, E2E_P01STATUS_NONEWDATA, E2E_P01STATUS_OK, E2E_P01STATUS_OKSOMELOST,
-                       E2E_P01STATUS_REPEATED, E2E_P01STATUS_SYNC, E2E_P01STATUS_WRONGCRC,
-                       E2E_P01STATUS_WRONGSEQUENCE, RX_BAD_LENGTH, CodecConfig, EncoderTx,
-                       ForceTx, FrameLayout, MessageLayout, P01Receiver, StatusTx, e2e_crc, p01_protect, usable)
+from bus.codec import (
+    E2E_P01_DATAID_ALT,
+    E2E_P01_DATAID_BOTH,
+    E2E_P01_DATAID_LOW,
+    E2E_P01_DATAID_NIBBLE,
+    E2E_P01STATUS_INITIAL,
+    E2E_P01STATUS_NONEWDATA,
+    E2E_P01STATUS_OK,
+    E2E_P01STATUS_OKSOMELOST,
+    E2E_P01STATUS_REPEATED,
+    E2E_P01STATUS_SYNC,
+    E2E_P01STATUS_WRONGCRC,
+    E2E_P01STATUS_WRONGSEQUENCE,
+    RX_BAD_LENGTH,
+    CodecConfig,
+    EncoderTx,
+    ForceTx,
+    FrameLayout,
+    MessageLayout,
+    P01Receiver,
+    StatusTx,
+    e2e_crc,
+    p01_protect,
+    usable,
+)
 from bus.dbc import default_dbc_path, load_database
 from bus.errors import BusError
-from hil.master import run_scenario
-from hil.scenario import load_scenario
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 MODES = (E2E_P01_DATAID_BOTH, E2E_P01_DATAID_ALT, E2E_P01_DATAID_LOW, E2E_P01_DATAID_NIBBLE)
 LAYOUT = FrameLayout.load(CodecConfig())

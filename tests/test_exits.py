@@ -15,11 +15,13 @@ from pathlib import Path
 import can
 import pytest
 
-from hil import files, outputs, signals
 from hil.errors import ConfigError, OutputError
-from hil.master import run_scenario
-from hil.recorder import read_trace
-from hil.scenario import load_scenario
+from hil.outputs import files
+from hil.outputs import rundir as outputs
+from hil.outputs.recorder import read_trace
+from hil.rig import signals
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 RUN_ARGS = ["run", "--set", "run.mode=realtime", "--set", "run.duration_s=60", "--set", "run.progress=true"]
 

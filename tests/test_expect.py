@@ -9,8 +9,8 @@ import xml.etree.ElementTree as ET
 import pytest
 
 from hil.errors import ConfigError
-from hil.expect import check, write_junit
-from hil.scenario import example_names, load_scenario
+from hil.rig.expect import check, write_junit
+from hil.rig.scenario import example_names, load_scenario
 
 RUN = {"stabilized": True, "fell": False, "interrupted": False, "settling_time_phi_s": 3.2,
        "settling_time_x_s": None, "overshoot_x_m": -0.9, "frames_rejected": 4, "firmware": {"timeouts": 1}}
@@ -84,7 +84,7 @@ def test_a_fallen_run_exits_1_naming_the_failed_expectation(tmp_path):
 @pytest.mark.slow  # seven 10 s lockstep runs
 @pytest.mark.parametrize("name", example_names())
 def test_shipped_scenarios_meet_their_expectations(name):
-    from hil.master import run_scenario
+    from hil.rig.master import run_scenario
 
     sc = load_scenario(name, ["run.progress=false"])
     outcomes = check(sc, run_scenario(sc, None, record=False).metrics)

@@ -15,7 +15,7 @@ import can
 import pytest
 
 from bus.canlog import CanLogWriter
-from bus.channel import (ACK_ERROR, BIT_ERROR, STUFF_ERROR, Channel, ChannelConfig, ErrorFrame, LockstepLink)
+from bus.channel import ACK_ERROR, BIT_ERROR, STUFF_ERROR, Channel, ChannelConfig, ErrorFrame, LockstepLink
 from bus.timing import frame_bits, worst_case_bits
 
 BIT = 1e-6  # 1 Mbit/s
@@ -189,8 +189,8 @@ def test_error_frame_messages_carry_the_error() -> None:
 
 
 def test_firmware_survives_its_own_node_going_bus_off(fmu_path: Path) -> None:
-    from hil.master import run_scenario
-    from hil.scenario import load_scenario
+    from hil.rig.master import run_scenario
+    from hil.rig.scenario import load_scenario
 
     sc = load_scenario(None, ["run.progress=false", "run.duration_s=1.0", "bus.bit_error_rate=1e-2"])
     result = run_scenario(sc, None, record=False, fmu_path=fmu_path)
@@ -205,8 +205,8 @@ def test_firmware_survives_its_own_node_going_bus_off(fmu_path: Path) -> None:
 
 def test_an_overloaded_bus_is_refused_with_its_load(fmu_path: Path) -> None:
     from hil.errors import ConfigError
-    from hil.master import run_scenario
-    from hil.scenario import load_scenario
+    from hil.rig.master import run_scenario
+    from hil.rig.scenario import load_scenario
 
     # worst-case frames: EncoderAngle (7 bytes) and ForceCommand (4) every ms, ControllerStatus (6) every 100 ms
     need = (worst_case_bits(7) * 1000 + worst_case_bits(4) * 1000 + worst_case_bits(6) * 10) / 10_000
@@ -250,8 +250,8 @@ def test_the_can_log_carries_the_node_s_state_changes(tmp_path, fmu_path, fmt):
 
     import can
 
-    from hil.master import run_scenario
-    from hil.scenario import load_scenario
+    from hil.rig.master import run_scenario
+    from hil.rig.scenario import load_scenario
 
     sc = load_scenario("hard", ["run.duration_s=1", "bus.bit_error_rate=0.01", f"bus.log_format={fmt}",
                                 "record.rerun=false", "run.progress=false"])

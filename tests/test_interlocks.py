@@ -15,8 +15,8 @@ from controller.design import cached_design
 from controller.errors import ConfigError
 from controller.firmware import STATE_FAULT, STATE_INIT, STATE_RUN, STATE_SAFE, Firmware
 from hil.errors import ConfigError as ScenarioError
-from hil.master import run_scenario
-from hil.scenario import load_scenario
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 DT = 1e-3
 LAYOUT = FrameLayout.load(CodecConfig())
@@ -157,7 +157,7 @@ def test_scenario_envelopes_are_validated(overrides, pattern):
 
 
 def test_a_trip_the_encoder_cannot_reach_is_refused():
-    from hil.wiring import codec_config
+    from hil.rig.wiring import codec_config
 
     with pytest.raises(ScenarioError, match=r"'sensor.cart_lsb_m' \(5e-06\) leaves the 20-bit CartPosition signal "
                                             r"a range of \+-2.621 m, less than controller.trip_x_m \(20 m\)"):

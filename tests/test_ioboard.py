@@ -4,9 +4,9 @@ import math
 import pytest
 
 from bus.codec import MODE_RUN, MODE_SAFE, RX_BAD_CRC, CodecConfig, EncoderRx, ForceTx, FrameLayout, usable
-from hil.ioboard import IoBoard
-from hil.master import run_scenario
-from hil.scenario import load_scenario
+from hil.rig.ioboard import IoBoard
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 
 def _board(**kw):
@@ -75,7 +75,7 @@ def test_long_loss_bursts_trip_the_watchdog_and_the_firmware_safe_state(fmu_path
 ])
 def test_a_scaling_the_frames_cannot_carry_is_refused(override, pattern):
     from hil.errors import ConfigError
-    from hil.wiring import codec_config
+    from hil.rig.wiring import codec_config
 
     with pytest.raises(ConfigError, match=pattern):
         codec_config(load_scenario(None, [override]))

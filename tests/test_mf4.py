@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from asammdf import MDF
 
-from hil.master import run_scenario
-from hil.scenario import load_scenario
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 DURATION = 1.0
 

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from controller.errors import ConfigError
 from controller.observers import Hoicd
 from controller.simulate import simulate_closed_loop
-from hil.disturbance import HeldSignal
-from controller.errors import ConfigError
+from hil.rig.disturbance import HeldSignal
 
 
 def test_cart_velocity_hoicd_matches_the_firmwares_discrete_differentiator_on_the_same_x():

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plant_fmu.errors import FmuError
 from plant_fmu import build
+from plant_fmu.errors import FmuError
 
 VARIABLES = {"m_p": "kg", "m_c": "kg", "l": "m", "g": "m/s2", "b_cart": "N.s/m", "b_pivot": "N.m.s/rad",
              "x0": "m", "x_dot0": "m/s", "phi0": "rad", "phi_dot0": "rad/s", "u": "N", "d": "N", "x": "m",
@@ -156,7 +156,7 @@ def test_fmpy_compiles_the_source_fmu_into_a_binary_that_simulates_identically(
 
 def test_cli_prints_path_last_and_errors_exit_2(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture,
                                                 fmu_path: Path, tmp_path: Path) -> None:
-    from hil.cli import main
+    from hil.cli.main import main
 
     monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(fmu_path.parent))
     assert main(["build-fmu", "--out", str(tmp_path / "x.fmu")]) == 0
@@ -168,7 +168,7 @@ def test_cli_prints_path_last_and_errors_exit_2(monkeypatch: pytest.MonkeyPatch,
 
 
 def test_simulate_command_prints_final_state(capsys: pytest.CaptureFixture, fmu_path: Path) -> None:
-    from hil.cli import main
+    from hil.cli.main import main
 
     assert main(["simulate", "--fmu", str(fmu_path), "--phi0", "0.3", "--duration", "0.5"]) == 0
     out = capsys.readouterr().out.strip().splitlines()

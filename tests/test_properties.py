@@ -15,10 +15,10 @@ import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus.codec import EncoderTx, ForceTx, FrameLayout, MODE_RUN
+from bus.codec import MODE_RUN, EncoderTx, ForceTx, FrameLayout
 from hil.errors import ConfigError
-from hil.scenario import SCHEMA, Scenario, load_scenario
-from hil.wiring import codec_config, make_firmware, make_ioboard
+from hil.rig.scenario import SCHEMA, Scenario, load_scenario
+from hil.rig.wiring import codec_config, make_firmware, make_ioboard
 
 SECTIONS = list(SCHEMA)
 DOTTED = [f"{s}.{k}" for s, keys in SCHEMA.items() for k in keys]

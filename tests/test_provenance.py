@@ -6,9 +6,9 @@ import importlib.metadata
 import json
 
 from controller.design import DesignConfig, cached_design
-from hil.master import run_scenario
-from hil.scenario import load_scenario
-from hil.wiring import reference_params
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
+from hil.rig.wiring import reference_params
 
 
 def test_metrics_and_scenario_record_versions_fmu_and_gains(tmp_path, fmu_path) -> None:

@@ -8,9 +8,18 @@ import pyarrow.compute as pc
 import pytest
 from rerun.chunk import RrdReader
 
-from hil.master import run_scenario
-from hil.recorder import CAN_NODE_SERIES, LATENCY, RATE_WINDOW_S, SERIES, TRACE_COLUMNS, VIEWS, read_trace, time_ns
-from hil.scenario import load_scenario
+from hil.outputs.recorder import (
+    CAN_NODE_SERIES,
+    LATENCY,
+    RATE_WINDOW_S,
+    SERIES,
+    TRACE_COLUMNS,
+    VIEWS,
+    read_trace,
+    time_ns,
+)
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 DURATION = 2.0
 
@@ -150,7 +159,7 @@ def test_recorded_times_round_half_a_nanosecond_up():
 
 def test_state_names_are_the_firmwares():
     from controller.firmware import STATE_NAMES as FIRMWARE_STATES
-    from hil.recorder import STATE_NAMES
+    from hil.outputs.recorder import STATE_NAMES
 
     assert STATE_NAMES == FIRMWARE_STATES
 
@@ -173,7 +182,7 @@ def test_a_trip_is_counted_when_the_firmware_enters_fault(fmu_path, tmp_path):
 def test_flat_row_buffer_gives_the_columns_of_row_tuples():
     """The lockstep loop's flat double buffer and the real-time loop's row tuples give the same arrays, bit for bit
     (ints, NaN, infinities and signed zeros included)."""
-    from hil.recorder import ROW_COLUMNS, RunBuffers
+    from hil.outputs.recorder import ROW_COLUMNS, RunBuffers
 
     rng = np.random.default_rng(13)
     special = [0.0, -0.0, np.nan, np.inf, -np.inf, 5e-324, 1.7976931348623157e308]
@@ -200,7 +209,7 @@ def test_trace_csv_reads_back_every_double_exactly_with_the_csv_module(tmp_path)
     bits: random bit patterns over the whole range, subnormals, signed zero, infinities and NaN."""
     import csv
 
-    from hil.recorder import write_trace
+    from hil.outputs.recorder import write_trace
 
     rng = np.random.default_rng(7)
     bits = rng.integers(0, 2**63, 4000, dtype=np.int64).view(float)
@@ -221,7 +230,7 @@ def test_trace_csv_reads_back_every_double_exactly_with_the_csv_module(tmp_path)
 
 def test_a_trace_of_no_rows_is_its_header(tmp_path):
     """An interrupted run before its first tick: trace.csv is the header line alone, and reads back empty."""
-    from hil.recorder import write_trace
+    from hil.outputs.recorder import write_trace
 
     write_trace(tmp_path / "trace.csv", {name: np.array([]) for name in TRACE_COLUMNS})
     assert (tmp_path / "trace.csv").read_text() == ",".join(TRACE_COLUMNS) + "\n"

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hil.master import run_scenario
-from hil.recorder import TRACE_COLUMNS, read_trace
-from hil.scenario import load_scenario
+from hil.outputs.recorder import TRACE_COLUMNS, read_trace
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 from plant_fmu.reference import PlantParams, derivatives
 
 

@@ -15,14 +15,14 @@ import can
 import cantools
 import numpy as np
 import pytest
+from conftest import skip_if_the_host_starved
 
 from bus.codec import MODE_RUN, ForceTx, FrameLayout
-from conftest import skip_if_the_host_starved
 from hil.errors import HilError
-from hil.nodes import run_controller_node, run_plant_node
-from hil.recorder import read_trace
-from hil.scenario import load_scenario
-from hil.wiring import codec_config, plant_params_and_start, reference_params
+from hil.outputs.recorder import read_trace
+from hil.realtime.nodes import run_controller_node, run_plant_node
+from hil.rig.scenario import load_scenario
+from hil.rig.wiring import codec_config, plant_params_and_start, reference_params
 from plant_fmu.reference import rk4_step
 
 _names = itertools.count()
@@ -169,7 +169,7 @@ def test_plant_gives_up_without_a_controller(fmu_path, tmp_path):
 
 
 def test_virtual_interface_across_processes_is_refused(capsys):
-    from hil.cli import main
+    from hil.cli.main import main
 
     assert main(["plant", "--set", "run.duration_s=1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -206,7 +206,7 @@ def test_ctrl_c_mid_run_leaves_readable_files(fmu_path, tmp_path):
 def test_realtime_run_on_a_configured_bus_puts_both_nodes_on_it(fmu_path, tmp_path):
     """run.mode=realtime with a bus channel: frames go through python-can as on vcan0, wall-clock stamped;
     a ForceCommand is applied when it arrives, not at the next tick."""
-    from hil.master import run_scenario
+    from hil.rig.master import run_scenario
 
     sc = load_scenario(None, ["run.mode=realtime", "run.duration_s=2", "run.progress=false",
                               "bus.interface=virtual", "bus.channel=rt-test"])
@@ -229,7 +229,7 @@ def test_realtime_run_on_a_configured_bus_puts_both_nodes_on_it(fmu_path, tmp_pa
 
 def test_fault_injection_is_refused_on_a_real_bus(fmu_path):
     from hil.errors import ConfigError
-    from hil.master import run_scenario
+    from hil.rig.master import run_scenario
 
     sc = load_scenario(None, ["run.mode=realtime", "bus.channel=rt-test2", "bus.drop_rate=0.1"])
     with pytest.raises(ConfigError, match="'bus.drop_rate' .* needs the channel model"):
@@ -239,7 +239,7 @@ def test_fault_injection_is_refused_on_a_real_bus(fmu_path):
 def test_realtime_section_sets_and_restores_scheduling_or_reports_the_refusal(monkeypatch):
     import gc
 
-    from hil import rt
+    from hil.realtime import rt
 
     before = (os.sched_getscheduler(0), os.sched_getaffinity(0), sys.getswitchinterval(), gc.isenabled())
     cpu = rt.pick_cpu(-1)
@@ -265,9 +265,9 @@ def test_realtime_section_sets_and_restores_scheduling_or_reports_the_refusal(mo
 def test_controller_side_is_not_stabilized_when_the_frames_stop(tmp_path, fine_switching):
     """The firmware holds the last measured angle when the plant goes quiet: the held value looks perfectly still,
     but the controller side saw nothing for the last second, so its verdict is not 'stabilized'."""
+    from bus.codec import EncoderTx
     from controller.firmware import STATE_RUN, STATE_SAFE
     from controller.metrics import is_stabilized
-    from bus.codec import EncoderTx
 
     sc = load_scenario(None, ["run.duration_s=2.5", "run.spin_s=0", "run.rt_priority=0", "controller.timeout_s=0.2"])
     layout = FrameLayout.load(codec_config(sc))

@@ -6,9 +6,9 @@ from pathlib import Path
 import pytest
 
 from controller import design
-from hil import scenario
 from hil.errors import ConfigError
-from hil.scenario import SCHEMA, example_names, load_scenario
+from hil.rig import scenario
+from hil.rig.scenario import SCHEMA, example_names, load_scenario
 
 
 def test_defaults_are_the_papers_case():
@@ -213,10 +213,10 @@ def test_gains_files_plant_ranges_are_the_scenarios():
 
 
 def test_docs_list_every_key_as_the_table_says():
-    """docs/scenarios.md holds the table generated from SCHEMA (python -m hil.scenario): it is current."""
+    """docs/scenarios.md holds the table generated from SCHEMA (python -m hil.rig.scenario): it is current."""
     doc = (Path(__file__).parent.parent / "docs" / "scenarios.md").read_text()
     assert scenario.markdown() in doc, "docs/scenarios.md is out of date: regenerate its table with " \
-                                       "`python -m hil.scenario`"
+                                       "`python -m hil.rig.scenario`"
 
 
 def test_a_plant_without_an_lqr_solution_is_a_design_error_not_a_crash():

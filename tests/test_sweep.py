@@ -18,9 +18,20 @@ import pyarrow.parquet as pq
 import pytest
 from scipy import stats
 
+from hil.batch.sweep import (
+    _WORKER,
+    Results,
+    _payload,
+    draw_samples,
+    execute_run,
+    expand,
+    load_spec,
+    parse_spec,
+    read_results,
+    results_schema,
+    run_sweep,
+)
 from hil.errors import ConfigError
-from hil.sweep import (Results, _payload, draw_samples, execute_run, expand, load_spec, parse_spec,
-                       read_results, results_schema, run_sweep, _WORKER)
 
 # wall-clock dependent metrics: everything else of a run is deterministic
 TIMING = {"wall_time_s", "real_time_factor", "setup_time_s", "task_time_s"}
@@ -69,7 +80,7 @@ def test_a_bad_spec_is_refused_by_key(tmp_path, text, key):
 
 
 def test_the_cli_refuses_a_bad_spec_with_one_error_line_and_writes_nothing(tmp_path, capsys):
-    from hil.cli import main
+    from hil.cli.main import main
 
     spec = _spec(tmp_path, '[grid]\n"bus.latency_s" = [0.001, -0.5]\n')
     out = tmp_path / "out"
@@ -177,7 +188,7 @@ def test_resume_from_results_with_other_columns_keeps_the_rows_in_the_new_column
     assert [r["frames_sent"] for r in back] == [None, 7] and back[0]["stabilized"] is True
 
 def _metrics_equal(row: dict, metrics: dict) -> None:
-    from hil.sweep import flatten_metrics
+    from hil.batch.sweep import flatten_metrics
 
     flat = {k: v for k, v in flatten_metrics(metrics).items() if k not in TIMING}
     assert flat, "no metrics"
@@ -186,7 +197,7 @@ def _metrics_equal(row: dict, metrics: dict) -> None:
 
 @pytest.mark.slow
 def test_an_8_run_sweep_on_2_workers_equals_cartpole_hil_run(tmp_path):
-    from hil.cli import main
+    from hil.cli.main import main
 
     out = tmp_path / "sweep"
     res = run_sweep(load_spec(_spec(tmp_path, EIGHT.format(duration=1.5))), out, workers=2, progress=False)
@@ -265,8 +276,8 @@ def test_an_interrupted_sweep_resumed_runs_only_the_missing_rows(tmp_path):
 
 
 def test_a_worker_s_reused_fmu_gives_the_trace_of_a_fresh_one(fmu_path):
-    from hil.master import run_scenario
-    from hil.scenario import load_scenario
+    from hil.rig.master import run_scenario
+    from hil.rig.scenario import load_scenario
     from plant_fmu.wrapper import FmuPlant
 
     sc = load_scenario("hard", {"run.duration_s": 1.0, "run.progress": False})
@@ -282,7 +293,7 @@ def test_a_worker_s_reused_fmu_gives_the_trace_of_a_fresh_one(fmu_path):
 def test_a_task_that_fails_on_the_cluster_is_returned_as_its_error_when_asked():
     import math
 
-    from hil.sweep import Engine
+    from hil.batch.sweep import Engine
 
     with Engine(workers=1, plants=[]) as engine:
         out = dict(engine.map_unordered(math.sqrt, [-1.0, 4.0], return_exceptions=True))
@@ -312,7 +323,7 @@ def test_text_valued_keys_are_plotted_on_named_ticks(tmp_path, grid):
     """A grid over a law (text, not a number) gets its plots and summary: one point per named value."""
     import pyarrow as pa
 
-    from hil.sweep_plots import write_report
+    from hil.batch.plots import write_report
 
     spec = load_spec(_spec(tmp_path, "[grid]\n" + "\n".join(grid) + "\n"))
     laws = ["lqr", "integrated"] * (1 if len(grid) == 1 else 2)

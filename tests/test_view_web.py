@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 import rerun as rr
 
-from hil.cli_view import free_port, start_web, stop
-from hil.master import run_scenario
-from hil.recorder import LATENCY, SERIES
-from hil.scenario import load_scenario
+from hil.cli.view import free_port, start_web, stop
+from hil.outputs.recorder import LATENCY, SERIES
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")

@@ -1,7 +1,7 @@
-"""Real time off the loop: the CAN log's writer process (hil.writer) writes the file writing in-process
+"""Real time off the loop: the CAN log's writer process (hil.realtime.writer) writes the file writing in-process
 writes, its loop side never blocks and counts what a full pipe refused, its errors are raised at the end naming
 the file, its log is finished even when the loop's process is killed; the CPUs' wake-up latency request
-(hil.rt) holds for the real-time section only."""
+(hil.realtime.rt) holds for the real-time section only."""
 from __future__ import annotations
 
 import os
@@ -17,9 +17,9 @@ import pytest
 
 from bus.canlog import CanLogWriter
 from bus.channel import BIT_ERROR, BusStateChange, _error_frame, data_frame
-from hil import rt
 from hil.errors import OutputError
-from hil.writer import LogWriterProcess
+from hil.realtime import rt
+from hil.realtime.writer import LogWriterProcess
 
 
 def _traffic(origin: float) -> list[can.Message]:
@@ -145,7 +145,7 @@ def test_a_file_that_cannot_be_created_is_refused_before_the_run(tmp_path: Path)
 _KILLED_PARENT = """
 import os, signal, sys
 from bus.channel import data_frame
-from hil.writer import LogWriterProcess
+from hil.realtime.writer import LogWriterProcess
 w = LogWriterProcess(sys.argv[1])
 w.start(0.0, shift=False)
 for k in range(3000):

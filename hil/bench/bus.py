@@ -18,8 +18,8 @@ from bus.channel import Channel, ChannelConfig, LockstepLink
 from bus.codec import EncoderRx, EncoderTx, ForceRx, ForceTx, FrameLayout
 from bus.dbc import load_database
 from bus.timing import frame_bits
-from hil.master import run_scenario
-from hil.scenario import load_scenario
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -15,9 +15,9 @@ import tempfile
 from pathlib import Path
 
 from hil.errors import ConfigError
-from hil.master import run_scenario
-from hil.rt import refusals
-from hil.scenario import load_scenario
+from hil.realtime.rt import refusals
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

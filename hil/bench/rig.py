@@ -16,8 +16,8 @@ from pathlib import Path
 
 import fmpy
 
-from hil.master import run_scenario
-from hil.scenario import load_scenario
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 from plant_fmu.build import build_fmu
 
 

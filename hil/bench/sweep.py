@@ -17,10 +17,10 @@ from pathlib import Path
 
 import fmpy
 
-from hil import rt
-from hil.master import run_scenario
-from hil.scenario import load_scenario
-from hil.sweep import Engine, _payload, execute_run, expand, parse_spec, run_sweep
+from hil.batch.sweep import Engine, _payload, execute_run, expand, parse_spec, run_sweep
+from hil.realtime import rt
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
 from plant_fmu.build import build_fmu
 
 

@@ -12,7 +12,7 @@ from controller.observers import Hoicd
 from hil.paper import causes, deviations, disturbance, sensitivity
 from hil.paper.runs import PHI0
 from hil.paper.tables import ERROR_TAIL_S, PAPER_TABLE2, PAPER_TABLE3, PUBLISHED_K, TABLE2_COLUMNS, rel_diff
-from hil.scenario import load_scenario
+from hil.rig.scenario import load_scenario
 from plant_fmu.reference import PlantParams
 
 

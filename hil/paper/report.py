@@ -24,7 +24,7 @@ from hil.paper.tables import (
     TABLE3_COLUMNS,
     TABLE3_ROWS,
 )
-from hil.scenario import load_scenario
+from hil.rig.scenario import load_scenario
 
 # Column names: the published value, then each condition by what it is (paper.json keeps the keys of CONDITIONS).
 COND_TITLES = {"paper": "1 continuous-time model", "ideal_rig": "2 ideal rig", "realistic_rig": "3 realistic rig"}
@@ -364,7 +364,7 @@ def render_report(results: Mapping[str, Any]) -> str:
         f"column 2): band-limited white noise of noise power {s['noise_power']} N^2 s added to the cart force (input "
         f"d of the FMU), held for {s['noise_sample_s'] * 1e3:g} ms (Simulink convention: variance = power / sample "
         f"time, so a standard deviation of {(s['noise_power'] / s['noise_sample_s']) ** 0.5:.3g} N), seed "
-        f"{s['seed']}; every condition sees the same samples (`hil.disturbance.white_noise_samples`). The "
+        f"{s['seed']}; every condition sees the same samples (`hil.rig.disturbance.white_noise_samples`). The "
         "paper states neither where the noise enters nor its sample time: both are our choice.",
         "",
         _anchor("deviations"),

@@ -2,15 +2,15 @@
 
 ``reproduce(out_dir)`` runs the cases of :data:`hil.paper.runs.EXPERIMENTS` under each of
 :data:`hil.paper.runs.CONDITIONS`, the stability sweeps on the realistic rig and a few reference runs that
-explain the differences from the published numbers, on the Dask workers of ``hil.sweep.Engine``; then it writes ``report.md``,
+explain the differences from the published numbers, on the Dask workers of ``hil.batch.sweep.Engine``; then it writes ``report.md``,
 ``paper.json``, the figures and one rerun recording per experiment.
 """
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import time
-import inspect
 from pathlib import Path
 from typing import Any, Callable
 
@@ -94,7 +94,7 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], workers: int, progress: b
     """Every task on the sweep engine's workers; a generator function (a bisection) is a job of several runs."""
     from tqdm import tqdm
 
-    from hil.sweep import Engine, task
+    from hil.batch.sweep import Engine, task
 
     jobs = [fn(*args) if inspect.isgeneratorfunction(fn) else task(fn, *args) for _, fn, args in tasks]
     bar = tqdm(total=len(tasks), desc="paper", unit="run", disable=not progress, dynamic_ncols=True)
@@ -198,18 +198,19 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     ----------
     out_dir : folder to write into (created).
     quick : shorter runs and coarser sweeps (for tests): same structure, rougher numbers.
-    workers : worker processes of the Dask local cluster (``hil.sweep.Engine``).
+    workers : worker processes of the Dask local cluster (``hil.batch.sweep.Engine``).
     progress : show a progress bar on stderr.
     """
     from controller.design import cached_design
-    from hil.paper import explain as paper_explain, gaps as paper_gaps
-    from hil.scenario import load_scenario
+    from hil.paper import explain as paper_explain
+    from hil.paper import gaps as paper_gaps
     from hil.paper.claims import evaluate
     from hil.paper.disturbance import disturbance_effect, seed_spread
     from hil.paper.figures import paper_figures
     from hil.paper.record import write_recording
     from hil.paper.report import paper_json, render_report
     from hil.paper.tables import RESPONSE_BAND, RESPONSE_DWELL_S
+    from hil.rig.scenario import load_scenario
     from plant_fmu.build import build_fmu
 
     wall0 = time.perf_counter()

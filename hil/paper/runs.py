@@ -18,7 +18,7 @@ names condition 1 with x_dot from a continuous-time differentiator on x, as the 
 shows what estimating x_dot that way costs.
 
 Every function here is a plain module-level function of picklable arguments, so the workers of
-``hil.sweep.Engine`` can run them; a stability limit is a job of one run at a time (:func:`stability_limit_steps`).
+``hil.batch.sweep.Engine`` can run them; a stability limit is a job of one run at a time (:func:`stability_limit_steps`).
 """
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ SPREAD_SEEDS = (1, 2, 3, 4)  # with SEED: five realisations of the disturbance, 
 
 def disturbance_signal(duration_s: float, seed: int = SEED):
     """The disturbance d(t) shared by every condition: the rig's own generator, seed and hold time."""
-    from hil.disturbance import HeldSignal, white_noise_samples
+    from hil.rig.disturbance import HeldSignal, white_noise_samples
 
     return HeldSignal(white_noise_samples(NOISE_POWER, NOISE_SAMPLE_S, duration_s, seed), NOISE_SAMPLE_S)
 
@@ -106,8 +106,8 @@ def run_case(condition: str, case: Case, duration_s: float, seed: int = SEED, **
         return _run_reference(case, duration_s, seed, cart_velocity="hoicd", **extra)
     if condition == "paper":
         return _run_reference(case, duration_s, seed, **extra)
-    from hil.master import run_scenario
-    from hil.scenario import load_scenario
+    from hil.rig.master import run_scenario
+    from hil.rig.scenario import load_scenario
 
     result = run_scenario(load_scenario(None, scenario_overrides(condition, case, duration_s, seed, **extra)),
                           None, record=False)
@@ -160,7 +160,7 @@ def stability_limit_steps(law: str, key: str, candidates: tuple[float, ...] | li
                           observer: str = "none") -> Generator[tuple, bool, dict[str, Any]]:
     """Bisection for the last of ``candidates`` (ordered from benign to harsh) that still stabilises.
 
-    A job of ``hil.sweep.Engine.drive``: yields each run it needs as ``(stabilises_at, *args)`` and receives
+    A job of ``hil.batch.sweep.Engine.drive``: yields each run it needs as ``(stabilises_at, *args)`` and receives
     whether it stabilised. Assumes one transition from stable to unstable along the list (checked at both ends).
     Returns ``{"law", "observer", "key", "limit", "first_unstable", "runs": [[value, stable], ...]}``; ``limit``
     is None when even the first candidate fails and ``first_unstable`` None when even the last succeeds.

@@ -20,11 +20,11 @@ import numpy as np
 from bus.canlog import CanLogWriter
 from bus.errors import BusError
 from controller.metrics import is_stabilized, overshoot, settling_time, undershoot
-from hil import files
 from hil.errors import ConfigError, OutputError
-from hil.recorder import RunBuffers, write_metrics, write_rerun, write_trace
-from hil.scenario import Scenario
-from hil.writer import LogWriterProcess
+from hil.outputs import files
+from hil.outputs.recorder import RunBuffers, write_metrics, write_rerun, write_trace
+from hil.realtime.writer import LogWriterProcess
+from hil.rig.scenario import Scenario
 
 FELL_RAD = math.pi / 2        # the pendulum has fallen past horizontal
 LOCK_FILE = ".cartpole-hil.lock"
@@ -213,7 +213,7 @@ def open_can_log(sc: Scenario, out_dir: Path, *, realtime: bool = False, cpus: s
     """The run's CAN log (the controller's view of the bus, bus.canlog), None for ``bus.log_format = none``.
 
     Lockstep: a writer the channel writes to directly, in simulation time. Real time: a
-    :class:`hil.writer.LogWriterProcess` on ``cpus`` (None: anywhere), whose ``start`` sets the origin once the
+    :class:`hil.realtime.writer.LogWriterProcess` on ``cpus`` (None: anywhere), whose ``start`` sets the origin once the
     run's clock starts.
     """
     fmt = sc["bus.log_format"]
@@ -293,10 +293,10 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
               metrics: Mapping[str, Any], *, record: bool) -> list[Path]:
     """Write the run's files after its CAN log was closed, each atomically, metrics.json last.
 
-    Call it with the terminating signals held (hil.signals.deferred). Raises OutputError naming the file.
+    Call it with the terminating signals held (hil.rig.signals.deferred). Raises OutputError naming the file.
     """
     from bus.codec import write_effective_dbc
-    from hil.wiring import codec_config
+    from hil.rig.wiring import codec_config
 
     out_dir = Path(out_dir)
     written = [out_dir / "scenario.toml"]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from hil.scenario import Scenario
+from hil.rig.scenario import Scenario
 
 # expect key -> (metrics.json key, what it bounds, unit)
 BOUNDS = {

@@ -31,13 +31,15 @@ from bus.channel import data_frame
 from bus.codec import FrameLayout, usable
 from controller.firmware import STATE_RUN
 from controller.metrics import STABLE_WINDOW_S
-from hil import outputs, rt, signals
-from hil.disturbance import HeldSignal, white_noise_samples
 from hil.errors import ConfigError, HilError
-from hil.recorder import ROW_COLUMNS, RunBuffers
-from hil.scenario import Scenario
-from hil.wiring import codec_config, make_firmware, make_ioboard, plant_params_and_start
-from hil.writer import LogWriterProcess
+from hil.outputs import rundir as outputs
+from hil.outputs.recorder import ROW_COLUMNS, RunBuffers
+from hil.realtime import rt
+from hil.realtime.writer import LogWriterProcess
+from hil.rig import signals
+from hil.rig.disturbance import HeldSignal, white_noise_samples
+from hil.rig.scenario import Scenario
+from hil.rig.wiring import codec_config, make_firmware, make_ioboard, plant_params_and_start
 from plant_fmu.build import build_fmu
 from plant_fmu.wrapper import FmuPlant
 
@@ -149,7 +151,7 @@ class _Node:
     def finish(self, metrics: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[Path]:
         if self.out_dir is None:
             return []
-        with signals.deferred():  # a signal now is only remembered (hil.cli maps it): the files are finished
+        with signals.deferred():  # a signal now is only remembered (hil.cli.main maps it): the files are finished
             return outputs.write_run(self.out_dir, self.sc, arrays, RunBuffers(), metrics, record=True)
 
 

@@ -6,11 +6,12 @@ import datetime as _dt
 from pathlib import Path
 from typing import Any, Mapping
 
-from hil import expect, outputs
-from hil.expect import junit_path
-from hil.master import run_scenario
-from hil.rt import refusals
-from hil.scenario import SCHEMA, example_names, load_scenario
+from hil.outputs import rundir as outputs
+from hil.realtime.rt import refusals
+from hil.rig import expect
+from hil.rig.expect import junit_path
+from hil.rig.master import run_scenario
+from hil.rig.scenario import SCHEMA, example_names, load_scenario
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -67,7 +68,7 @@ def verdict(sc: Any, metrics: Mapping[str, Any], junit: Path | None, *, suite: s
 
 
 def exit_code(outcomes: list[Any]) -> int:
-    """1 when an expectation failed, else 0 (after every file is written; hil.cli maps the signals that came to
+    """1 when an expectation failed, else 0 (after every file is written; hil.cli.main maps the signals that came to
     130 / 143 / 129 and errors to 2 / 3)."""
     return 1 if any(o.failed for o in outcomes) else 0
 

@@ -163,7 +163,7 @@ def start_web(rrds: Sequence[Path], web_port: int = DEFAULT_WEB_PORT) -> tuple[s
 
 def serve_web(rrds: Sequence[Path], web_port: int = DEFAULT_WEB_PORT) -> int:
     """Serve the web viewer until Ctrl-C (or until rerun exits); 0 when stopped with Ctrl-C (the CLI then
-    exits with the signal's status, hil.signals)."""
+    exits with the signal's status, hil.rig.signals)."""
     proc, url = start_web(rrds, web_port)
     print(f"serving the rerun web viewer: open {url}", flush=True)
     print("press Ctrl-C to stop", flush=True)

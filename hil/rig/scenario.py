@@ -17,8 +17,8 @@ import tomli_w
 
 from controller.design import load_gains
 from controller.errors import ConfigError as GainsError
-from hil import files
 from hil.errors import ConfigError
+from hil.outputs import files
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -111,7 +111,7 @@ MAX_STEPS = 1_000_000  # sensor samples, controller ticks or noise samples in on
 FORCE_STEPS_MIN = 10   # actuator.u_max must span at least this many force (and DAC) steps
 
 # Every key with a physically meaningful range; docs/scenarios.md is generated from this table
-# (python -m hil.scenario --markdown) and tests/test_scenario.py checks that it is current.
+# (python -m hil.rig.scenario --markdown) and tests/test_scenario.py checks that it is current.
 SCHEMA: dict[str, dict[str, Key]] = {
     "run": {
         "duration_s": Key(10.0, float, _in(0.0, 3600.0, open_low=True), "", "simulated duration", "s"),
@@ -327,15 +327,19 @@ def _read_file(file: Path) -> dict[str, Any]:
     return flat
 
 
+# The shipped scenarios (`cartpole-hil run NAME`) are data of the hil package, beside its sub-packages.
+SHIPPED_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
 def example_names() -> list[str]:
-    return sorted(p.stem for p in (Path(__file__).parent / "scenarios").glob("*.toml"))
+    return sorted(p.stem for p in SHIPPED_DIR.glob("*.toml"))
 
 
 def _find(path: str | Path) -> Path:
     file = Path(path)
     if str(path).strip() and file.is_file():
         return file
-    shipped = Path(__file__).parent / "scenarios" / f"{path}.toml"
+    shipped = SHIPPED_DIR / f"{path}.toml"
     if shipped.is_file():
         return shipped
     raise ConfigError(f"scenario file {_show(str(path))} not found (shipped examples: {', '.join(example_names())})")
@@ -495,5 +499,5 @@ def markdown() -> str:
     return "\n".join(lines) + "\n"
 
 
-if __name__ == "__main__":  # python -m hil.scenario --markdown: the key table of docs/scenarios.md
+if __name__ == "__main__":  # python -m hil.rig.scenario --markdown: the key table of docs/scenarios.md
     print(markdown(), end="")

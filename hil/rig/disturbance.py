@@ -13,7 +13,7 @@ import numpy as np
 
 from hil.errors import ConfigError
 
-MAX_SAMPLES = 10_000_000  # 80 MB of samples; a scenario allows at most hil.scenario.MAX_STEPS
+MAX_SAMPLES = 10_000_000  # 80 MB of samples; a scenario allows at most hil.rig.scenario.MAX_STEPS
 
 
 def white_noise_samples(power: float, sample_s: float, duration_s: float, seed: int) -> np.ndarray:

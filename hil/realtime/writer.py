@@ -2,7 +2,7 @@
 
 The loop hands each CAN frame to :meth:`LogWriterProcess.on_message_received`: the frame is packed into a
 25-byte record and written to a non-blocking pipe (one ``os.write``, a few microseconds, never waiting). A child
-process (``python -m hil.writer``) reads the pipe every ``period_s`` and writes the frames with
+process (``python -m hil.realtime.writer``) reads the pipe every ``period_s`` and writes the frames with
 :class:`bus.canlog.CanLogWriter` (python-can's BLF/ASC/MF4 writers, whose encoding and zlib compression take
 milliseconds). When the pipe is full the frame is counted in ``overflows``, not written: the loop never waits
 for the disk.
@@ -47,8 +47,8 @@ import can
 
 from bus.canlog import CanLogWriter
 from bus.errors import BusError
-from hil import files
 from hil.errors import OutputError
+from hil.outputs import files
 
 #: The pipe's capacity asked of the kernel (F_SETPIPE_SZ): about 10 s of the rig's CAN traffic at 1 kHz.
 PIPE_BYTES = 1 << 20
@@ -109,7 +109,7 @@ class LogWriterProcess:
             self.setup["pipe_bytes"] = fcntl.fcntl(self._fd, getattr(fcntl, "F_GETPIPE_SZ", 1032))
             os.set_blocking(self._fd, False)
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "hil.writer", str(self.path), node, repr(float(period_s))],
+                [sys.executable, "-m", "hil.realtime.writer", str(self.path), node, repr(float(period_s))],
                 stdin=rfd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
                 env={**os.environ, "PYTHONPATH": _import_path()})
         except BaseException:
@@ -247,7 +247,7 @@ class LogWriterProcess:
 
 def _import_path() -> str:
     """PYTHONPATH for the child: the folder this package is imported from first, so the child runs this code."""
-    root = str(Path(__file__).resolve().parent.parent)
+    root = str(Path(__file__).resolve().parents[2])
     rest = os.environ.get("PYTHONPATH", "")
     return root + (os.pathsep + rest if rest else "")
 

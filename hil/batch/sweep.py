@@ -33,7 +33,7 @@ from distributed import Client, LocalCluster, WorkerPlugin, as_completed
 from scipy import stats
 
 from hil.errors import USER_ERRORS, ConfigError
-from hil.scenario import SCHEMA, Scenario, load_scenario
+from hil.rig.scenario import SCHEMA, Scenario, load_scenario
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -250,7 +250,7 @@ def expand(spec: Spec) -> list[Run]:
     then seeds. ``seeds = N`` means run.seed = s0, s0 + 1, ..., s0 + N - 1 with s0 the base scenario's run.seed.
     """
     from controller.design import load_gains
-    from hil.wiring import codec_config
+    from hil.rig.wiring import codec_config
 
     where = f"sweep spec {spec.source}"
     try:
@@ -331,7 +331,7 @@ class PrepareWorker(WorkerPlugin):
 
     def setup(self, worker: Any) -> None:
         from controller.design import DesignConfig, cached_design
-        from hil.master import run_scenario
+        from hil.rig.master import run_scenario
         from plant_fmu.build import build_fmu
         from plant_fmu.reference import PlantParams
 
@@ -353,7 +353,7 @@ _WORKER: dict[str, Any] = {}  # what PrepareWorker left in this worker process
 
 def execute_run(payload: Mapping[str, Any]) -> dict[str, Any]:
     """Worker task: one lockstep run; returns its row (metrics flattened; an error becomes the ``error`` text)."""
-    from hil.master import run_scenario
+    from hil.rig.master import run_scenario
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {**_identity(payload), "error": None}
@@ -639,8 +639,8 @@ def run_sweep(spec: Spec, out: Path, *, scheduler: str | None = None, workers: i
     ``engine``: an Engine already started (its workers are used as they are); by default one is started for
     the sweep (``scheduler``, ``workers``) and closed at the end.
     """
-    from hil.master import run_scenario
-    from hil.sweep_plots import write_report
+    from hil.batch.plots import write_report
+    from hil.rig.master import run_scenario
 
     runs = expand(spec)  # everything that can refuse the spec, before anything runs or is written
     probe = run_scenario(runs[0].scenario.with_overrides({"run.duration_s": 2e-3}), None, record=False)
@@ -691,7 +691,7 @@ def run_sweep(spec: Spec, out: Path, *, scheduler: str | None = None, workers: i
 
 def _plants(runs: Sequence[Run]) -> list[dict[str, float]]:
     """The base run's plant (for its gains), or nothing to design when the run brings its own gains file."""
-    from hil.wiring import reference_params
+    from hil.rig.wiring import reference_params
 
     sc = runs[0].scenario
     if sc["controller.gains"]:

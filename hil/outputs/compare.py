@@ -19,9 +19,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from hil import cli_view
+from hil.cli import view as cli_view
 from hil.errors import ConfigError
-from hil.recorder import TRACE_COLUMNS, read_trace
+from hil.outputs.recorder import TRACE_COLUMNS, read_trace
 
 TIME_TOL_S = 1e-12  # two runs tick at the same times when their time columns agree to this
 

@@ -12,10 +12,11 @@ import argparse
 import datetime as _dt
 from pathlib import Path
 
-from hil import nodes, outputs
-from hil.cli_run import exit_code, header, table, timing_rows, verdict, verdict_lines
-from hil.expect import junit_path
-from hil.scenario import load_scenario
+from hil.cli.run import exit_code, header, table, timing_rows, verdict, verdict_lines
+from hil.outputs import rundir as outputs
+from hil.realtime import nodes
+from hil.rig.expect import junit_path
+from hil.rig.scenario import load_scenario
 
 
 def _common(p: argparse.ArgumentParser) -> None:

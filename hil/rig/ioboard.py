@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-from bus.codec import (MODE_RUN, RX_STATUS_NAMES, CodecConfig, EncoderTx, ForceRx, FrameLayout, usable)
+from bus.codec import MODE_RUN, RX_STATUS_NAMES, CodecConfig, EncoderTx, ForceRx, FrameLayout, usable
 
 
 class IoBoard:

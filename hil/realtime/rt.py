@@ -32,7 +32,7 @@ def pick_cpu(setting: int, side: str = "run") -> int | None:
 
 
 def writer_cpus(loop_cpu: int | None) -> set[int] | None:
-    """The CPUs of a writer process beside a loop on ``loop_cpu`` (hil.writer): the others (None, anywhere, on a
+    """The CPUs of a writer process beside a loop on ``loop_cpu`` (hil.realtime.writer): the others (None, anywhere, on a
     single-CPU machine or where affinity is not supported)."""
     if not hasattr(os, "sched_getaffinity"):
         return None
@@ -87,7 +87,7 @@ def realtime_section(cpu: int | None, priority: int, idle_latency_us: int = -1) 
     refusals) for metrics.json.
 
     Everything is restored on exit. Affinity and the scheduling policy apply to the calling thread only
-    (Linux); the CAN log's writer process (hil.writer) keeps normal scheduling on the other CPUs.
+    (Linux); the CAN log's writer process (hil.realtime.writer) keeps normal scheduling on the other CPUs.
     """
     report: dict[str, Any] = {"gc": "frozen and disabled", "switch_interval_s": SWITCH_INTERVAL_S}
     gc_was_enabled = gc.isenabled()

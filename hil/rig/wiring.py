@@ -12,8 +12,8 @@ from controller.cfirmware import CFirmware
 from controller.design import DesignConfig, cached_design, load_gains
 from controller.firmware import Firmware
 from hil.errors import ConfigError
-from hil.ioboard import IoBoard
-from hil.scenario import Scenario
+from hil.rig.ioboard import IoBoard
+from hil.rig.scenario import Scenario
 from plant_fmu.reference import PlantParams
 
 PLANT_PARAMETERS = ("m_p", "m_c", "l", "g", "b_cart", "b_pivot", "track_limit")

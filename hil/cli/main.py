@@ -8,7 +8,7 @@ and turns the project's errors into one ``error: ...`` line and an exit code, in
 
     0 success; 1 an expectation of the run failed (the run's verdict, mapped by the command); 2 bad input;
     3 an I/O error (a full disk, a permission), naming the file; 130 / 143 / 129 after SIGINT / SIGTERM / SIGHUP
-    (the files are finished first, see hil.signals).
+    (the files are finished first, see hil.rig.signals).
 """
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ import importlib
 import sys
 from typing import NoReturn, Sequence
 
-from hil import signals
 from hil.errors import USER_ERRORS, OutputError
+from hil.rig import signals
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_IO = 0, 1, 2, 3
 
@@ -27,12 +27,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "build-fmu": ("plant_fmu.cli", "build the CartPole FMI 2.0 FMU (cached by a hash of its sources)"),
     "simulate": ("plant_fmu.cli_simulate", "simulate the FMU alone (free swing or forced) and print the final state"),
     "design": ("controller.cli", "design the LQR, T-S fuzzy PDC and ref [11] gains and write gains.json"),
-    "run": ("hil.cli_run", "run a HIL scenario: plant FMU, CAN bus and controller firmware together"),
-    "plant": ("hil.cli_nodes", "run the plant node alone in real time on a python-can bus"),
-    "controller": ("hil.cli_nodes", "run the controller node alone in real time on a python-can bus"),
-    "view": ("hil.cli_view", "open a run's recording.rrd in the rerun viewer"),
-    "sweep": ("hil.cli_sweep", "run a sweep or Monte-Carlo study of scenario keys on Dask (results table, plots)"),
-    "compare": ("hil.compare", "compare runs: metrics side by side, where their traces first differ, one viewer"),
+    "run": ("hil.cli.run", "run a HIL scenario: plant FMU, CAN bus and controller firmware together"),
+    "plant": ("hil.cli.nodes", "run the plant node alone in real time on a python-can bus"),
+    "controller": ("hil.cli.nodes", "run the controller node alone in real time on a python-can bus"),
+    "view": ("hil.cli.view", "open a run's recording.rrd in the rerun viewer"),
+    "sweep": ("hil.cli.sweep", "run a sweep or Monte-Carlo study of scenario keys on Dask (results table, plots)"),
+    "compare": ("hil.outputs.compare", "compare runs: metrics side by side, where their traces first differ, one viewer"),
     "paper": ("hil.paper.cli", "reproduce the paper's tables and figures and write report.md"),
     "bench": ("hil.bench.cli", "run a benchmark: fmu, controller, bus, rig, realtime or sweep"),
 }

@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pyarrow as pa  # noqa: E402
 
-from hil.scenario import SCHEMA  # noqa: E402
+from hil.rig.scenario import SCHEMA  # noqa: E402
 
 WORST_ROWS = 10
 SCHEMA_KEYS = {f"{s}.{k}" for s, keys in SCHEMA.items() for k in keys}

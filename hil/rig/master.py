@@ -20,9 +20,10 @@ from typing import Any, Iterator
 import numpy as np
 
 from bus.channel import LOG_BATCH, REALTIME_LOG_BATCH
-from hil import rt, signals
-from hil.recorder import RunBuffers
-from hil.scenario import Scenario
+from hil.outputs.recorder import RunBuffers
+from hil.realtime import rt
+from hil.rig import signals
+from hil.rig.scenario import Scenario
 
 INF = math.inf
 LATE_MISS_S = 0.5e-3  # a real-time tick later than this is a deadline miss
@@ -45,8 +46,8 @@ class Rig:
 
     def __init__(self, scenario: Scenario, *, fmu_path: Path | None = None, plant: Any = None) -> None:
         from bus.channel import LockstepLink
-        from hil.provenance import provenance
-        from hil.wiring import channel_config, gains_for, make_firmware, make_ioboard, plant_params_and_start
+        from hil.outputs.provenance import provenance
+        from hil.rig.wiring import channel_config, gains_for, make_firmware, make_ioboard, plant_params_and_start
         from plant_fmu.build import build_fmu
         from plant_fmu.wrapper import FmuPlant
 
@@ -92,8 +93,8 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     Returns when the run completes or is interrupted (Ctrl-C): in both cases the files are complete and
     readable, and ``RunResult.interrupted`` says which.
     """
-    from hil import outputs
-    from hil.provenance import toml_header
+    from hil.outputs import rundir as outputs
+    from hil.outputs.provenance import toml_header
 
     setup0 = time.perf_counter()
     rig = Rig(scenario, fmu_path=fmu_path, plant=plant)  # all that can refuse the scenario, before any file exists
@@ -107,7 +108,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
                 out_dir = Path(out_dir)
                 out_dir.mkdir(parents=True, exist_ok=True)
                 scenario.save(out_dir / "scenario.toml", header=toml_header(rig.provenance))
-                if record:  # real time: written by a writer process, off the loop (hil.writer)
+                if record:  # real time: written by a writer process, off the loop (hil.realtime.writer)
                     log = outputs.open_can_log(scenario, out_dir, realtime=realtime,
                                                cpus=rt.writer_cpus(rt.pick_cpu(scenario["run.cpu"])))
                     if log is not None:
@@ -125,7 +126,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
         if not interrupted:
             with _collector_paused(), _realtime_section(scenario) as rt_report:
                 loop.run()
-    except KeyboardInterrupt:  # SIGINT, SIGTERM or SIGHUP (hil.signals): finish the files
+    except KeyboardInterrupt:  # SIGINT, SIGTERM or SIGHUP (hil.rig.signals): finish the files
         interrupted = True
     except BaseException:
         with signals.deferred():
@@ -205,7 +206,7 @@ class _Loop:
 
     def run(self) -> None:
         from bus.channel import data_frame
-        from hil.disturbance import white_noise_samples
+        from hil.rig.disturbance import white_noise_samples
 
         if self.rig.scenario["run.mode"] != "realtime":
             self._run_lockstep()
@@ -325,7 +326,7 @@ class _Loop:
         asked of the channel only after a send or a delivery (nothing else changes it), telling it when the
         next frame will be sent (the channel then plans each bus attempt once)."""
         from bus.channel import data_frame
-        from hil.disturbance import white_noise_samples
+        from hil.rig.disturbance import white_noise_samples
 
         rig, sc, buf = self.rig, self.rig.scenario, self.buffers
         plant, io, fw, link = rig.plant, rig.io, rig.firmware, rig.link
@@ -448,7 +449,7 @@ def _on_real_bus(sc: Scenario) -> bool:
 def _realtime_link(sc: Scenario) -> Any:
     from bus.canbus import RealtimeLink
     from hil.errors import ConfigError
-    from hil.nodes import bus_args
+    from hil.realtime.nodes import bus_args
 
     for key in ("bus.drop_rate", "bus.burst_drop_rate", "bus.bit_error_rate", "bus.payload_fault_rate"):
         if sc[key] != 0.0:
@@ -460,7 +461,7 @@ def _realtime_link(sc: Scenario) -> Any:
 
 
 def _realtime_section(sc: Scenario) -> Any:
-    """Real time: CPU affinity, SCHED_FIFO and a short switch interval for the loop (hil.rt)."""
+    """Real time: CPU affinity, SCHED_FIFO and a short switch interval for the loop (hil.realtime.rt)."""
     if sc["run.mode"] != "realtime":
         return contextlib.nullcontext({})
     return rt.realtime_section(rt.pick_cpu(sc["run.cpu"]), sc["run.rt_priority"], sc["run.idle_latency_us"])

@@ -18,8 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.batch.sweep import load_spec, run_sweep
     from hil.errors import ConfigError
-    from hil.sweep import load_spec, run_sweep
 
     if args.resume and args.out is None:
         raise ConfigError("--resume needs --out DIR (the folder of the sweep to complete)")
