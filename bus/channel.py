@@ -581,28 +581,19 @@ class Channel:
     def _run(self, limit: float, commit: bool, horizon: float = math.inf) -> float:
         """Play the bus attempts that start before ``limit``; returns the earliest delivery time they produce.
 
+        Each turn is one attempt on the wire: :meth:`_arbitrate` picks the frame and its start,
+        :meth:`_outcome` says at which bit it fails (if it does) and who listens, then :meth:`_attempt_failed`
+        or :meth:`_transmitted` apply it.
+
         With ``commit`` the outcomes are final (counters, statistics, deliveries, log). Without, the caller has
         saved the state (:meth:`_look_ahead`): the limit then shrinks to the earliest delivery found (nothing
         starting later can be delivered earlier), play stops at ``horizon`` (the returned time is then a bound:
         nothing is delivered before it), and ``journal`` lists what to undo.
         """
-        bit_s = self._bit_s
-        nodes = self._node_list
         earliest = math.inf
         journal = self._journal
         while self._pending:
-            free_at = self._free_at
-            start, win, wkey = math.inf, None, 0
-            for nd in nodes:
-                h = nd.heap
-                if h:
-                    s = free_at
-                    if nd.t_last > s:
-                        s = nd.t_last
-                    if nd.ready_at > s:
-                        s = nd.ready_at
-                    if s < start or (s == start and h[0][0] < wkey):
-                        start, wkey, win = s, h[0][0], nd
+            start, win = self._arbitrate()
             if start >= limit or (not commit and (start >= earliest or start >= horizon)):
                 if not commit and start >= horizon and start < earliest:
                     earliest = start
@@ -610,58 +601,99 @@ class Channel:
             if self._n_off:
                 self._runs_until(start, commit)
             f = win.heap[0][1]
-            n = f.attempt
-            k = 0
-            if f.errors:  # most frames have no drawn errors
-                if f.more and n >= len(f.errors):
-                    self._more_errors(f)
-                k = f.errors[n] if n < len(f.errors) else 0
-            receivers = [o for o in win.others if o.state != BUS_OFF] if self._n_off else win.others
-            ack_slot = 0
-            if k or not receivers:
-                ack_slot = f.bits - IFS_BITS - 8  # SOF through the ACK slot
-                if not receivers and (k == 0 or k > ack_slot):
-                    k = ack_slot  # nobody acknowledges
-            if k:
-                self._attempt_failed(f, win, receivers, start, k, ack_slot, commit)
-                if not commit:
-                    journal.append((f, n))
-                f.attempt = n + 1
-                continue
-            # a clean attempt: the frame is on the wire to its end
-            entry = heapq.heappop(win.heap)
-            self._pending -= 1
-            if not commit:
-                journal.append((win, entry))
-            on_bus = f.bits * bit_s
-            end = start + on_bus
-            eof = end - self._ifs_s
-            self._free_at = end
-            if win.tec:
-                self._set(win, win.tec - 1, win.rec, eof, commit)
-            if win.state == ERROR_PASSIVE:
-                win.ready_at = end + SUSPEND_BITS * bit_s
-            for rx in receivers:
-                if rx.rec:
-                    self._set(rx, rx.tec, rx.rec - 1 if rx.rec <= PASSIVE_LIMIT else REC_AFTER_PASSIVE, eof,
-                              commit)
+            if f.errors or self._n_off or not win.others:  # this attempt may fail (most frames have no errors)
+                k, ack_slot, receivers = self._outcome(f, win)
+                if k:
+                    self._attempt_failed(f, win, receivers, start, k, ack_slot, commit)
+                    if not commit:
+                        journal.append((f, f.attempt))
+                    f.attempt += 1
+                    continue
+            else:  # no drawn error, every other node listening: the attempt goes through
+                receivers = win.others
+            t_first = self._transmitted(f, win, receivers, start, commit)
+            if t_first < earliest:
+                earliest = t_first
+        return earliest
+
+    def _arbitrate(self) -> tuple[float, _Node | None]:
+        """The next attempt: its start and the node that wins the bus (whose head frame goes on the wire).
+
+        A node can start at the end of the bus's last attempt, once its frame is submitted and once an
+        error-passive node's suspend-transmission time is over; of those starting first, the lowest frame key
+        (identifier, then submit order) wins arbitration. ``(inf, None)`` when no node has a frame."""
+        free_at = self._free_at
+        start, win, wkey = math.inf, None, 0
+        for nd in self._node_list:
+            h = nd.heap
+            if h:
+                s = free_at
+                if nd.t_last > s:
+                    s = nd.t_last
+                if nd.ready_at > s:
+                    s = nd.ready_at
+                if s < start or (s == start and h[0][0] < wkey):
+                    start, wkey, win = s, h[0][0], nd
+        return start, win
+
+    def _outcome(self, f: _Frame, tx: _Node) -> tuple[int, int, Any]:
+        """How the next attempt of ``f`` by ``tx`` ends: ``(k, ack_slot, receivers)``.
+
+        ``k`` is the attempt's first errored bit (1-based), 0 for a clean attempt; a frame nobody is there to
+        acknowledge fails at its ACK slot. ``ack_slot`` (the bit of the ACK slot) is set when the attempt fails
+        or has no receivers, else 0. ``receivers`` are the nodes that are not bus-off but the sender."""
+        n = f.attempt
+        k = 0
+        if f.errors:  # most frames have no drawn errors
+            if f.more and n >= len(f.errors):
+                self._more_errors(f)
+            k = f.errors[n] if n < len(f.errors) else 0
+        receivers = [o for o in tx.others if o.state != BUS_OFF] if self._n_off else tx.others
+        ack_slot = 0
+        if k or not receivers:
+            ack_slot = f.bits - IFS_BITS - 8  # SOF through the ACK slot
+            if not receivers and (k == 0 or k > ack_slot):
+                k = ack_slot  # nobody acknowledges
+        return k, ack_slot, receivers
+
+    def _transmitted(self, f: _Frame, tx: _Node, receivers: Any, start: float, commit: bool) -> float:
+        """A clean attempt of ``f`` by ``tx`` from ``start``: the frame is on the wire to its end. Counters,
+        the log's Tx copy, then the receivers' delivery times (FIFO per receiver); returns the earliest of
+        those (inf for a frame the channel drops). With ``commit`` the deliveries are queued."""
+        bit_s = self._bit_s
+        entry = heapq.heappop(tx.heap)
+        self._pending -= 1
+        if not commit:
+            self._journal.append((tx, entry))
+        on_bus = f.bits * bit_s
+        end = start + on_bus
+        eof = end - self._ifs_s
+        self._free_at = end
+        if tx.tec:
+            self._set(tx, tx.tec - 1, tx.rec, eof, commit)
+        if tx.state == ERROR_PASSIVE:
+            tx.ready_at = end + SUSPEND_BITS * bit_s
+        for rx in receivers:
+            if rx.rec:
+                self._set(rx, rx.tec, rx.rec - 1 if rx.rec <= PASSIVE_LIMIT else REC_AFTER_PASSIVE, eof, commit)
+        if commit:
+            self.busy_time_s += on_bus
+            if self.log is not None and tx.name == self._log_node:
+                self._log_seq = seq = self._log_seq + 1  # _next_log_seq(), inline
+                self._log_events.append((eof, seq, data_frame(f.msg.arbitration_id, f.msg.data, eof)))
+        if f.dropped:
             if commit:
-                self.busy_time_s += on_bus
-                if self.log is not None and win.name == self._log_node:
-                    self._log_seq = seq = self._log_seq + 1  # _next_log_seq(), inline
-                    self._log_events.append((eof, seq, data_frame(f.msg.arbitration_id, f.msg.data, eof)))
-            if f.dropped:
-                if commit:
-                    self.frames_dropped += 1
-                continue
-            t_del = eof + f.delay
-            for rx in receivers:
-                t_node = rx.last_delivery if rx.last_delivery > t_del else t_del
-                rx.last_delivery = t_node
-                if t_node < earliest:
-                    earliest = t_node
-            if commit:
-                self._deliver(f, receivers)
+                self.frames_dropped += 1
+            return math.inf
+        t_del = eof + f.delay
+        earliest = math.inf
+        for rx in receivers:
+            t_node = rx.last_delivery if rx.last_delivery > t_del else t_del
+            rx.last_delivery = t_node
+            if t_node < earliest:
+                earliest = t_node
+        if commit:
+            self._deliver(f, receivers)
         return earliest
 
     def _attempt_failed(self, f: _Frame, tx: _Node, receivers: list, start: float, k: int, ack_slot: int,
