@@ -262,7 +262,8 @@ def _error_frame(t: float, msg: can.Message, *, code: int, position: int, sender
     e = _new_object(ErrorFrame)
     e.timestamp = t
     e.arbitration_id = msg.arbitration_id
-    e.is_extended_id = e.is_remote_frame = e.is_fd = e.bitrate_switch = e.error_state_indicator = False
+    e.is_remote_frame = e.is_fd = e.bitrate_switch = e.error_state_indicator = False
+    e.is_extended_id = msg.is_extended_id
     e.is_error_frame = True
     e.is_rx = is_rx
     e.channel = None
@@ -436,8 +437,8 @@ class Channel:
         self._seq = seq = self._seq + 1
         can_id, data = msg.arbitration_id, msg.data
         n = len(data)
-        if not (0 <= can_id <= 0x7FF and n <= 8):
-            bits = frame_bits(can_id, data)  # raises the BusError that names the field
+        if msg.is_extended_id or not (0 <= can_id <= 0x7FF and n <= 8):
+            bits = frame_bits(can_id, data, extended=msg.is_extended_id)  # raises the BusError that names the field
         elif self._c_stuff is not None:  # frame_bits, its argument check and sum inline; stuff bits in C
             bits = 34 + 8 * n + self._c_stuff(can_id, data) + TAIL_BITS + IFS_BITS
         elif (bits := self._bits_cache.get(key := (can_id, bytes(data)))) is None:  # in Python, cached
@@ -445,7 +446,10 @@ class Channel:
             if len(cache) >= 4096:
                 cache.clear()
             bits = cache[key] = 34 + 8 * n + _stuff_bits(can_id, data) + TAIL_BITS + IFS_BITS
-        f = _Frame(msg, sender, t, (can_id << 40) | seq, bits)  # arbitration: lowest ID, then first submitted
+        # arbitration: lowest ID (base frames: the 11 bits; an extended frame after a base one of its 11 base bits,
+        # then by its 18 extension bits), then first submitted
+        arb = ((can_id >> 18) << 20 | 0xC0000 | can_id & 0x3FFFF) if msg.is_extended_id else can_id << 20
+        f = _Frame(msg, sender, t, (arb << 40) | seq, bits)
         # the frame's fate, drawn in a fixed order
         if self._jitter_only:  # the block below for jitter alone: one draw
             f.delay = self._latency + self._random() * self._jitter
@@ -498,7 +502,8 @@ class Channel:
     def _more_errors(self, f: _Frame) -> None:
         """A frame that failed all its drawn attempts (its node recovered in between): draw the next ones from a
         generator of its own, so that a look-ahead and the committed plan agree."""
-        rng = random.Random(f"{self.config.seed}/{f.key}/{len(f.errors)}")
+        frame = f.msg.arbitration_id << 40 | f.key & 0xFFFFFFFFFF  # the ID and the submission's number
+        rng = random.Random(f"{self.config.seed}/{frame}/{len(f.errors)}")
         more = self._draw_errors(rng, f.bits - IFS_BITS)
         f.errors, f.more = f.errors + more, len(more) == MAX_ATTEMPTS
 
@@ -969,17 +974,20 @@ class LockstepLink:
         Name of the virtual CAN channel; default unique per link, so concurrent rigs never hear each other.
     log
         Passed to :class:`Channel`.
+    channel
+        The channel model to use (a :class:`bus.restbus.RestbusChannel`, say) instead of a new
+        :class:`Channel` of ``config`` and ``log``; its nodes must include :data:`NODES`.
     """
 
     _names = itertools.count(1)
     polls = False  # deliveries are scheduled: next_event_time() says when
 
     def __init__(self, config: ChannelConfig | None = None, *, channel_name: str | None = None,
-                 log: Any = None) -> None:
+                 log: Any = None, channel: "Channel | None" = None) -> None:
         if channel_name is None:
             channel_name = f"cartpole-hil-{os.getpid()}-{next(LockstepLink._names)}"
         self.channel_name = channel_name
-        self.channel = Channel(config, log=log, nodes=NODES)
+        self.channel = Channel(config, log=log, nodes=NODES) if channel is None else channel
         self._buses: dict[str, can.BusABC] = {}
         try:
             for node in NODES:

@@ -120,25 +120,49 @@ def _stuff_bits(can_id: int, data: bytes) -> int:
     return (acc >> 12) + (entry >> 4)
 
 
-def frame_bits(can_id: int, data: bytes, *, ifs: bool = True) -> int:
-    """Exact number of bits of a base-format data frame on the wire, stuff bits included.
+def frame_bits(can_id: int, data: bytes, *, ifs: bool = True, extended: bool = False) -> int:
+    """Exact number of bits of a data frame on the wire, stuff bits included.
 
     Parameters
     ----------
     can_id
-        11-bit identifier.
+        11-bit identifier (29-bit with ``extended``).
     data
         Payload, 0 to 8 bytes.
     ifs
         Count the 3-bit inter-frame space after the frame.
+    extended
+        Extended format (:func:`extended_stuff_bits`).
 
     Raises
     ------
     BusError
         Identifier or length out of range.
     """
+    if extended:
+        return 54 + 8 * len(data) + extended_stuff_bits(can_id, data) + TAIL_BITS + (IFS_BITS if ifs else 0)
     _check(can_id, data)
     return 34 + 8 * len(data) + _stuff_bits(can_id, data) + TAIL_BITS + (IFS_BITS if ifs else 0)
+
+
+def extended_stuff_bits(can_id: int, data: bytes) -> int:
+    """Stuff bits of an extended-format data frame (ISO 11898-1): SOF, base ID 11, SRR (recessive), IDE
+    (recessive), ID extension 18, RTR, r1, r0, DLC 4, data, CRC 15: 54 + 8n stuffed bits, built bit by bit."""
+    if not 0 <= can_id <= 0x1FFFFFFF:
+        raise BusError(f"extended CAN identifier must be 29-bit (0..0x1FFFFFFF), got {can_id:#x}")
+    if len(data) > 8:
+        raise BusError(f"classical CAN data length must be 0..8 bytes, got {len(data)}")
+    bits = [0] + [(can_id >> (28 - i)) & 1 for i in range(11)] + [1, 1] + \
+        [(can_id >> (17 - i)) & 1 for i in range(18)] + [0, 0, 0] + [(len(data) >> (3 - i)) & 1 for i in range(4)]
+    bits += [(b >> (7 - i)) & 1 for b in data for i in range(8)]
+    crc = crc15(bits)
+    bits += [(crc >> (14 - i)) & 1 for i in range(15)]
+    value, count, stuffs = -1, 0, 0
+    for bit in bits:
+        value, count = (value, count + 1) if bit == value else (bit, 1)
+        if count == 5:
+            stuffs, value, count = stuffs + 1, 1 - value, 1
+    return stuffs
 
 
 def frame_time_s(can_id: int, data: bytes, bitrate: int, *, ifs: bool = True) -> float:
@@ -148,14 +172,16 @@ def frame_time_s(can_id: int, data: bytes, bitrate: int, *, ifs: bool = True) ->
     return frame_bits(can_id, data, ifs=ifs) / bitrate
 
 
-def worst_case_bits(dlc: int, *, ifs: bool = True) -> int:
-    """Longest possible frame with ``dlc`` data bytes: 34 + 8n stuffable bits, at most (33 + 8n) // 4 stuff bits.
+def worst_case_bits(dlc: int, *, ifs: bool = True, extended: bool = False) -> int:
+    """Longest possible frame with ``dlc`` data bytes: g + 8n stuffable bits (g = 34, 54 extended), at most
+    (g - 1 + 8n) // 4 stuff bits (Davis et al. 2007, eq. 1).
 
-    ``worst_case_bits(8) == 135`` (with the inter-frame space).
+    ``worst_case_bits(8) == 135`` (with the inter-frame space), ``worst_case_bits(8, extended=True) == 160``.
     """
     if not 0 <= dlc <= 8:
         raise BusError(f"classical CAN data length must be 0..8 bytes, got {dlc}")
-    return 34 + 8 * dlc + (33 + 8 * dlc) // 4 + TAIL_BITS + (IFS_BITS if ifs else 0)
+    g = 54 if extended else 34
+    return g + 8 * dlc + (g - 1 + 8 * dlc) // 4 + TAIL_BITS + (IFS_BITS if ifs else 0)
 
 
 def offered_load(frames: Iterable[tuple[int, float]], bitrate: int) -> tuple[float, float]:

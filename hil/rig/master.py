@@ -47,7 +47,9 @@ class Rig:
     def __init__(self, scenario: Scenario, *, fmu_path: Path | None = None, plant: Any = None) -> None:
         from bus.channel import LockstepLink
         from hil.outputs.provenance import provenance
-        from hil.rig.wiring import channel_config, gains_for, make_firmware, make_ioboard, plant_params_and_start
+        from bus.restbus import RestbusChannel
+        from hil.rig.wiring import (channel_config, gains_for, make_firmware, make_ioboard, plant_params_and_start,
+                                    restbus_plan)
         from plant_fmu.build import build_fmu
         from plant_fmu.wrapper import FmuPlant
 
@@ -67,8 +69,13 @@ class Rig:
             self.gains = gains_for(sc)
             self.provenance = provenance(self.fmu_path, self.gains)
             self.firmware = make_firmware(sc, self._clock, gains=self.gains)
-            channel = channel_config(sc)  # refuses an overloaded bus
-            self.link = _realtime_link(sc) if _on_real_bus(sc) else LockstepLink(channel)
+            self.restbus = restbus_plan(sc)  # None without restbus.dbc
+            channel = channel_config(sc, self.restbus)  # refuses an overloaded bus
+            if _on_real_bus(sc):
+                self.link = _realtime_link(sc)
+            else:
+                self.link = LockstepLink(channel, channel=None if self.restbus is None else
+                                         RestbusChannel(channel, self.restbus))
         except BaseException:
             if self._own_plant:
                 self.plant.close()
@@ -76,6 +83,12 @@ class Rig:
 
     def _clock(self) -> float:
         return self.now
+
+    def rig_names(self) -> dict[int, str]:
+        """The rig's messages by frame ID."""
+        from hil.rig.wiring import rig_messages
+
+        return {can_id: name for name, can_id, _, _ in rig_messages(self.scenario)}
 
     def close(self) -> None:
         self.link.shutdown()
@@ -202,6 +215,7 @@ class _Loop:
             "firmware": self.rig.firmware.counters(),
             "ioboard": {"frames_accepted": self.rig.io.frames_accepted, "frames_rejected": self.rig.io.frames_rejected,
                         "e2e_status": self.rig.io.e2e_status()},
+            **(ch.metrics(self.rig.rig_names()) if hasattr(ch, "metrics") else {}),
         }
 
     def run(self) -> None:

@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping, Sequence
 import can
 import tomli_w
 
+from bus.restbus import shipped_dbc_dir
 from controller.design import load_gains
 from controller.errors import ConfigError as GainsError
 from hil.errors import ConfigError
@@ -105,6 +106,31 @@ def _gains_file(v: str) -> bool:
 
 
 _gains_file.rule = "an existing gains.json file (or empty)"  # type: ignore[attr-defined]
+
+def _dbc_ref(v: str) -> bool:
+    """A restbus DBC: empty, a file, or the name of a shipped one (bus/vehicle/NAME.dbc)."""
+    try:
+        return v == "" or Path(v).is_file() or (shipped_dbc_dir() / f"{v}.dbc").is_file()
+    except (OSError, ValueError):
+        return False
+
+
+_dbc_ref.rule = "a DBC file, the name of a shipped one (ford_lincoln_base_pt), or empty"  # type: ignore[attr-defined]
+
+
+def _names(v: list) -> bool:
+    return all(isinstance(x, str) and x for x in v)
+
+
+_names.rule = "a list of node names"  # type: ignore[attr-defined]
+
+
+def _names_or_ids(v: list) -> bool:
+    return all((isinstance(x, str) and x) or (isinstance(x, int) and not isinstance(x, bool) and
+                                              0 <= x <= 0x1FFFFFFF) for x in v)
+
+
+_names_or_ids.rule = "a list of message names and frame IDs (0..0x1FFFFFFF)"  # type: ignore[attr-defined]
 
 SEED_MAX = 2 ** 64 - 1
 MAX_STEPS = 1_000_000  # sensor samples, controller ticks or noise samples in one run: its buffers stay in memory
@@ -223,6 +249,22 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "kind": Key("none", str, _one_of("none", "white"), "", "disturbance force on the cart"),
         "power": Key(0.01, float, _in(0.0, 1e4), "", "noise power of the white noise", "N^2 s"),
         "sample_s": Key(0.01, float, _in(1e-5, 10.0), "", "noise sample (hold) time", "s"),
+    },
+    "restbus": {  # bus.restbus: the rest of a vehicle's traffic from its DBC (docs/restbus.md)
+        "dbc": Key("", str, _dbc_ref, "",
+                   "the vehicle DBC whose periodic messages (GenMsgCycleTime or CycleTime) are sent at their cycle "
+                   "time beside the rig's; a relative path is taken from the scenario file's folder; empty = no "
+                   "restbus"),
+        "nodes": Key([], list, _names, "", "the DBC's sender nodes to simulate; empty = every sender"),
+        "exclude": Key([], list, _names_or_ids, "", "messages left out, by name or frame ID"),
+        "payload": Key("zero", str, _one_of("zero", "random", "initial"), "",
+                       "payload: all zero, random bytes per frame (seeded by run.seed), or every signal at its "
+                       "GenSigStartValue"),
+        "phase": Key("random", str, _one_of("zero", "random"), "",
+                     "first release: all at t = 0 (zero) or uniform within the period (random, seeded by run.seed)"),
+        "fd_as_classic": Key(False, bool, None, "",
+                             "send the DBC's CAN FD messages of at most 8 bytes as classical frames (refused "
+                             "otherwise)"),
     },
     "record": {
         "rerun": Key(True, bool, None, "", "write recording.rrd"),
@@ -403,6 +445,8 @@ def _coerce(dotted: str, spec: Key, value: Any, base: Path | None = None) -> Any
         raise ConfigError(f"scenario key '{dotted}' must not hold a NUL character, got {shown}")
     if spec.check is _gains_file and value and base is not None:
         value = str((base / value).absolute())  # a relative path is taken from the scenario file's folder
+    if spec.check is _dbc_ref and value and base is not None and (base / value).is_file():
+        value = str((base / value).absolute())
     if spec.check is not None and not spec.check(value):
         raise ConfigError(f"scenario key '{dotted}' must be {spec.rule}, got {shown}")
     return value

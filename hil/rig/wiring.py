@@ -7,6 +7,7 @@ from typing import Any, Callable
 
 from bus.channel import ChannelConfig
 from bus.codec import CodecConfig, FrameLayout
+from bus.restbus import check_collisions, load_plan, resolve_dbc
 from bus.timing import offered_load
 from controller.cfirmware import CFirmware
 from controller.design import DesignConfig, cached_design, load_gains
@@ -68,18 +69,50 @@ def codec_config(sc: Scenario) -> Any:
     return cfg
 
 
-def channel_config(sc: Scenario) -> Any:
+def status_period_s() -> float:
+    """The ControllerStatus heartbeat's period (the rig keeps the firmware's default)."""
+    return inspect.signature(Firmware).parameters["status_period_s"].default
+
+
+def rig_messages(sc: Scenario) -> list[tuple[str, int, int, float]]:
+    """The rig's periodic frames as ``(name, frame ID, DLC, period s)``: EncoderAngle every sensor period,
+    ForceCommand every controller period, the ControllerStatus heartbeat."""
+    layout = FrameLayout.load(codec_config(sc))
+    return [("EncoderAngle", layout.encoder_id, layout.encoder_dlc, sc["sensor.period_s"]),
+            ("ForceCommand", layout.force_id, layout.force_dlc, sc["controller.period_s"]),
+            ("ControllerStatus", layout.status_id, layout.status_dlc, status_period_s())]
+
+
+def restbus_plan(sc: Scenario) -> Any:
+    """The restbus of a scenario (bus.restbus), or None without ``restbus.dbc``: its DBC read, its messages
+    chosen and checked against the rig's (an ID of the rig's own is refused unless excluded)."""
+    if not sc["restbus.dbc"]:
+        return None
+    plan = load_plan(resolve_dbc(sc["restbus.dbc"]), nodes=sc["restbus.nodes"], exclude=sc["restbus.exclude"],
+                     payload=sc["restbus.payload"], phase=sc["restbus.phase"], seed=sc["run.seed"],
+                     fd_as_classic=sc["restbus.fd_as_classic"])
+    check_collisions(plan, {name: can_id for name, can_id, _, _ in rig_messages(sc)})
+    return plan
+
+
+def channel_config(sc: Scenario, plan: Any = None) -> Any:
     """The channel model of a scenario; an overloaded bus is refused here, before anything runs.
 
     The load counts the rig's periodic frames (EncoderAngle every sensor period, ForceCommand every controller
-    period, the ControllerStatus heartbeat) at their worst-case length: above 100% the transmit queues grow
-    without bound. ``bus.allow_overload = true`` runs such a bus anyway.
+    period, the ControllerStatus heartbeat) and the restbus ``plan``'s at their worst-case length: above 100%
+    the transmit queues grow without bound. ``bus.allow_overload = true`` runs such a bus anyway.
     """
-    layout = FrameLayout.load(codec_config(sc))
-    status_s = inspect.signature(Firmware).parameters["status_period_s"].default  # the rig keeps the default
-    frames = ((layout.encoder_dlc, 1.0 / sc["sensor.period_s"]), (layout.force_dlc, 1.0 / sc["controller.period_s"]),
-              (layout.status_dlc, 1.0 / status_s))
+    status_s = status_period_s()
+    frames = [(dlc, 1.0 / period) for _, _, dlc, period in rig_messages(sc)]
     worst, least = offered_load(frames, sc["bus.bitrate"])
+    if plan is not None and plan.messages:
+        rest = plan.offered_load(sc["bus.bitrate"])
+        if worst + rest > 1.0 and not sc["bus.allow_overload"]:
+            raise ConfigError(
+                f"restbus DBC '{plan.dbc}': its {len(plan.messages)} periodic messages need {rest:.1%} of the "
+                f"{sc['bus.bitrate']} bit/s bus (bus.bitrate) at worst-case stuffing, with the rig's frames "
+                f"({worst:.1%}) {worst + rest:.1%}; leave senders out (restbus.nodes, restbus.exclude), raise "
+                f"bus.bitrate, or set bus.allow_overload = true to run it anyway")
     if worst > 1.0 and not sc["bus.allow_overload"]:
         raise ConfigError(
             f"scenario key 'bus.bitrate' ({sc['bus.bitrate']!r}) overloads the bus: EncoderAngle every "
