@@ -76,6 +76,10 @@ def _structs(real: type) -> dict[str, type]:
     return {"Signal": Signal, "Message": Message, "Params": Params, "Frame": Frame, "Telemetry": Telemetry}
 
 
+ctypes_mirrors = _structs  # for another image of the same core (controller.pil: the target's)
+INIT_ERRORS = {**_INIT_ERRORS, -100: "a parameter image of the wrong size"}
+
+
 class Library:
     """A loaded C firmware image: its functions with their signatures, and the ctypes mirrors of its structs."""
 

@@ -133,6 +133,26 @@ def timing_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
     return rows
 
 
+def target_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """Processor-in-the-loop only: the target, its image, its stack and what a tick costs it."""
+    tg = m.get("target")
+    if not tg:
+        return []
+    rows = [("target", f"{tg['board']} ({tg['cpu']}, {tg['precision']} precision) in QEMU"),
+            ("image text / data / bss", f"{tg['text_bytes']} / {tg['data_bytes']} / {tg['bss_bytes']} B"),
+            ("stack used at most", f"{_fmt(tg['stack_bytes_max'], ' B')} of {tg['stack_bytes']} B")]
+    if tg["instructions_per_tick_max"] is not None:
+        rows.append(("instructions per tick max / mean",
+                     f"{tg['instructions_per_tick_max']} / {tg['instructions_per_tick_mean']:.0f} "
+                     f"(+-{tg['instructions_resolution']}, cfw_tick on the target's SysTick)"))
+    hf = tg.get("hardfault")
+    if hf:
+        rows.append(("TARGET HARDFAULT", f"at tick {hf['tick']} (t = {hf['t_s']:.6g} s): pc 0x{hf['pc']:08X}, "
+                     f"lr 0x{hf['lr']:08X}, CFSR 0x{hf['cfsr']:08X}, HFSR 0x{hf['hfsr']:08X}, "
+                     f"address 0x{hf['fault_address']:08X}; no frames from it since"))
+    return rows
+
+
 def verdict_lines(outcomes: list[Any]) -> list[str]:
     """One line per failed expectation, after a count."""
     if not outcomes:
@@ -170,6 +190,6 @@ def summary(m: Mapping[str, Any], scenario: Any = None, outcomes: list[Any] | No
         ("latency mean / max", f"{_fmt(m['latency_mean_s'] and m['latency_mean_s'] * 1e6, ' us')} / "
                                f"{_fmt(m['latency_max_s'] and m['latency_max_s'] * 1e6, ' us')}"),
         ("real-time factor", f"{_fmt(m['real_time_factor'], 'x', 3)} ({_fmt(m['wall_time_s'], ' s', 3)} wall)"),
-    ] + timing_rows(m)
+    ] + timing_rows(m) + target_rows(m)
     tail = verdict_lines(outcomes) if outcomes is not None else []
     return "\n".join(head + table(rows) + tail)

@@ -77,6 +77,7 @@ class Rig:
                 self.link = LockstepLink(channel, channel=None if self.restbus is None else
                                          RestbusChannel(channel, self.restbus))
         except BaseException:
+            _close_firmware(getattr(self, "firmware", None))
             if self._own_plant:
                 self.plant.close()
             raise
@@ -91,9 +92,19 @@ class Rig:
         return {can_id: name for name, can_id, _, _ in rig_messages(self.scenario)}
 
     def close(self) -> None:
-        self.link.shutdown()
-        if self._own_plant:
-            self.plant.close()
+        try:
+            self.link.shutdown()
+        finally:
+            _close_firmware(self.firmware)
+            if self._own_plant:
+                self.plant.close()
+
+
+def _close_firmware(fw: Any) -> None:
+    """A firmware on a target (processor-in-the-loop) ends its emulator; the host firmwares have nothing to end."""
+    close = getattr(fw, "close", None)
+    if close is not None:
+        close()
 
 
 def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: bool = True,
@@ -133,6 +144,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     buffers = RunBuffers()
     loop = _Loop(rig, buffers, log, progress=progress)
     interrupted = bool(early)
+    lost: ConnectionError | None = None
     rt_report: dict[str, Any] = {}
     wall0 = time.perf_counter()
     try:
@@ -141,6 +153,8 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
                 loop.run()
     except KeyboardInterrupt:  # SIGINT, SIGTERM or SIGHUP (hil.rig.signals): finish the files
         interrupted = True
+    except ConnectionError as exc:  # a target that stopped answering (PIL): the files, then its error line
+        interrupted, lost = True, exc
     except BaseException:
         with signals.deferred():
             _close(rig, log)
@@ -155,9 +169,13 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
         metrics["provenance"] = rig.provenance
         if realtime:
             metrics.update(_realtime_metrics(loop.actuation, rt_report, log))
+        if hasattr(rig.firmware, "target_metrics"):  # processor-in-the-loop: the target's sizes and costs
+            metrics["target"] = rig.firmware.target_metrics()
         files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record) \
             if out_dir is not None else []
     interrupted = interrupted or bool(late)
+    if lost is not None:
+        raise lost
     inputs = {"t": np.asarray(buffers.input_t), "u": np.asarray(buffers.input_u),
               "d": np.asarray(buffers.input_d)}
     return RunResult(metrics=metrics, trace=arrays, out_dir=out_dir, interrupted=interrupted, files=files,

@@ -241,9 +241,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "gains": Key("", str, _gains_file, "",
                      "gains.json to use (cartpole-hil design --out), designed for this plant; a relative path is "
                      "taken from the scenario file's folder; empty = the cached default design"),
-        "firmware": Key("python", str, _one_of("python", "c", "c-float"), "",
+        "firmware": Key("python", str, _one_of("python", "c", "c-float", "qemu-m4", "qemu-m4-float"), "",
                         "firmware implementation: python (controller/firmware.py), c (controller/c/, the same "
-                        "bits in double precision) or c-float (the C firmware in single precision)"),
+                        "bits in double precision), c-float (the C firmware in single precision), qemu-m4 / "
+                        "qemu-m4-float (the C firmware as Cortex-M4F machine code in QEMU's mps2-an386, over "
+                        "SLCAN: processor-in-the-loop, lockstep only; docs/pil.md)"),
     },
     "disturbance": {
         "kind": Key("none", str, _one_of("none", "white"), "", "disturbance force on the cart"),
@@ -497,6 +499,10 @@ def _check_consistency(v: dict[str, dict[str, Any]]) -> None:
         raise ConfigError(
             f"scenario key 'plant.x0' ({plant['x0']!r}) must lie within plant.track_limit "
             f"({plant['track_limit']!r})")
+    if ctl["firmware"].startswith("qemu-") and run["mode"] != "lockstep":
+        raise ConfigError(
+            f"scenario key 'run.mode' ({run['mode']!r}) with controller.firmware {ctl['firmware']!r}: "
+            f"processor-in-the-loop runs in lockstep only (the rig drives each tick of the target; docs/pil.md)")
     _check_envelopes(v)
     if ctl["gains"]:
         _check_gains_plant(ctl["gains"], plant)

@@ -17,6 +17,7 @@ from hil.rig.ioboard import IoBoard
 from hil.rig.scenario import Scenario
 from plant_fmu.reference import PlantParams
 
+PIL_FIRMWARES = {"qemu-m4": "double", "qemu-m4-float": "float"}  # controller.pil.link.FIRMWARES
 PLANT_PARAMETERS = ("m_p", "m_c", "l", "g", "b_cart", "b_pivot", "track_limit")
 PLANT_START = ("x0", "x_dot0", "phi0", "phi_dot0")
 
@@ -142,4 +143,8 @@ def make_firmware(sc: Scenario, clock: Callable[[], float], gains: dict[str, Any
     firmware = sc["controller.firmware"]
     if firmware == "python":
         return Firmware(gains, **kwargs)
+    if firmware in PIL_FIRMWARES:  # processor-in-the-loop: the C firmware on an emulated Cortex-M4F (docs/pil.md)
+        from controller.pil.link import QemuFirmware
+
+        return QemuFirmware(gains, precision=PIL_FIRMWARES[firmware], **kwargs)
     return CFirmware(gains, precision="float" if firmware == "c-float" else "double", **kwargs)
