@@ -11,6 +11,7 @@ SysTick counts cfw_tick took. Nothing depends on the target's clock, so a run re
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import math
@@ -35,8 +36,9 @@ if "controller.pil" not in serial.protocol_handler_packages:
     serial.protocol_handler_packages.append("controller.pil")  # bufsocket://
 
 # the reserved IDs of controller/c/bsp/pil.h
-ID_PARAMS, ID_INFO, ID_INIT, ID_RXTIME, ID_TICK, ID_DUMP, ID_FAULT_TEST = (
-    0x1FFF0000, 0x1FFFFF00, 0x1FFFFF01, 0x1FFFFF02, 0x1FFFFF03, 0x1FFFFF04, 0x1FFFFF0F)
+ID_PARAMS, ID_INFO, ID_INIT, ID_RXTIME, ID_TICK, ID_DUMP, ID_ECHO, ID_FAULT_TEST = (
+    0x1FFF0000, 0x1FFFFF00, 0x1FFFFF01, 0x1FFFFF02, 0x1FFFFF03, 0x1FFFFF04, 0x1FFFFF05, 0x1FFFFF0F)
+ID_MATH, ID_MATH_SIN, ID_MATH_COS = 0x1FFFFF06, 0x1FFFFF84, 0x1FFFFF85
 ID_INFO_REPLY, ID_INIT_REPLY, ID_END, ID_STACK, ID_ERROR = 0x1FFFFF80, 0x1FFFFF81, 0x1FFFFF82, 0x1FFFFF83, 0x1FFFFF8E
 ID_TICK_TM, ID_DUMP_TM, ID_FAULT = 0x1FFFFF90, 0x1FFFFFA0, 0x1FFFFFF0
 PIL_ERRORS = {1: "a tick before a successful init", 2: "a frame without its arrival time",
@@ -126,22 +128,15 @@ class QemuFirmware:
 
     # --- the link -------------------------------------------------------------------------------------------
     def _connect(self, boot_s: float) -> None:
-        """python-can's slcan driver on the UART; the target answers V once it runs (nothing sleeps 2 s)."""
-        deadline = time.monotonic() + boot_s
         try:
-            self.bus = can.Bus(interface="slcan", channel=f"{self.url}?connect_s={boot_s:g}", sleep_after_open=0,
-                               bitrate=1000000)
-        except can.CanError as exc:
-            raise self._lost_at_start(f"cannot open the link: {exc}") from exc
-        while self.bus.get_version(0.05) == (None, None):
-            if time.monotonic() > deadline or not self.target.alive():
-                raise self._lost_at_start(f"no answer to SLCAN V within {boot_s:g} s")
-        self.bus.open()  # again: an O sent while the UART was not yet enabled was lost
+            self.bus = open_slcan(self.target, boot_s)
+        except TargetLostError as exc:
+            raise self._lost_at_start(exc.strerror) from None
 
     def _lost_at_start(self, what: str) -> TargetLostError:
-        out = self.target.output()
+        out = [ln for ln in self.target.output().splitlines() if "warning:" not in ln]
         return TargetLostError(self.url, f"the target ({image.BOARD} in QEMU, pid {self.target.pid}) did not "
-                                         f"start: {what}" + (f"; QEMU said: {out.splitlines()[-1]}" if out else ""))
+                                         f"start: {what}" + (f"; QEMU said: {out[-1]}" if out else ""))
 
     def _send(self, can_id: int, data: bytes = b"", extended: bool = True) -> None:
         self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended))
@@ -324,6 +319,15 @@ class QemuFirmware:
                 "ticks": self.ticks, "rx_overruns": self.rx_overruns, "hardfault": self.hardfault,
                 "lost": self.lost}
 
+    def libm(self, x: float) -> tuple[float, float]:
+        """The target C library's sin and cos of x as the core calls them (sinf / cosf of float(x) in single
+        precision): where a PIL trace departs from its SIL twin, these tell whether newlib and glibc differ."""
+        self._send(ID_MATH, struct.pack("<d", x))
+        fmt = "<d" if self.precision == "double" else "<f"
+        s, = struct.unpack(fmt, self._expect(ID_MATH_SIN, "sin").data)
+        c, = struct.unpack(fmt, self._expect(ID_MATH_COS, "cos").data)
+        return s, c
+
     def fault_test(self) -> None:
         """Make the target read unmapped memory (its HardFault report then ends the firmware's ticks)."""
         self._send(ID_FAULT_TEST, b"FAULT!")
@@ -339,6 +343,31 @@ class QemuFirmware:
                     pass  # a dead link: the process is ended below either way
         finally:
             self.target.close()
+
+
+def open_slcan(target: QemuTarget, boot_s: float = BOOT_S) -> Any:
+    """python-can's slcan driver on a target's UART, once the target answers.
+
+    The driver's 2 s sleep after opening (for adapters that reset when the port opens) is skipped: the URL
+    handler retries the connection while QEMU starts, then SLCAN V is asked until the firmware answers, and O is
+    sent again (one sent before the firmware enabled its UART was lost).
+    """
+    url = f"bufsocket://127.0.0.1:{target.port}"
+    deadline = time.monotonic() + boot_s
+    try:
+        bus = can.Bus(interface="slcan", channel=f"{url}?connect_s={boot_s:g}", sleep_after_open=0, bitrate=1000000)
+    except (can.CanError, ValueError) as exc:
+        raise TargetLostError(url, f"cannot open the link: {exc}") from exc
+    try:
+        while bus.get_version(0.05) == (None, None):
+            if time.monotonic() > deadline or not target.alive():
+                raise TargetLostError(url, f"no answer to SLCAN V within {boot_s:g} s")
+        bus.open()
+    except BaseException:
+        with contextlib.suppress(can.CanError, serial.SerialException, OSError):
+            bus.shutdown()
+        raise
+    return bus
 
 
 class _Mirror:

@@ -171,6 +171,10 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
             metrics.update(_realtime_metrics(loop.actuation, rt_report, log))
         if hasattr(rig.firmware, "target_metrics"):  # processor-in-the-loop: the target's sizes and costs
             metrics["target"] = rig.firmware.target_metrics()
+            if scenario["controller.sil_compare"] and not interrupted:  # and its SIL twin (hil.rig.pil)
+                from hil.rig.pil import sil_difference
+
+                metrics["sil_difference"] = sil_difference(scenario, arrays, fmu_path=rig.fmu_path)
         files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record) \
             if out_dir is not None else []
     interrupted = interrupted or bool(late)

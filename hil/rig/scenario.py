@@ -246,6 +246,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "bits in double precision), c-float (the C firmware in single precision), qemu-m4 / "
                         "qemu-m4-float (the C firmware as Cortex-M4F machine code in QEMU's mps2-an386, over "
                         "SLCAN: processor-in-the-loop, lockstep only; docs/pil.md)"),
+        "sil_compare": Key(True, bool, None, "",
+                           "qemu-m4 / qemu-m4-float only: also run the scenario on the host build of the same C "
+                           "firmware (c / c-float) and write where the traces differ to metrics.json "
+                           "sil_difference"),
     },
     "disturbance": {
         "kind": Key("none", str, _one_of("none", "white"), "", "disturbance force on the cart"),

@@ -4,6 +4,7 @@
  * frames the controller received, each after its arrival time (PIL_ID_RXTIME), and the tick time (PIL_ID_TICK);
  * the target runs cfw_tick once and answers with the frames to send, the tick's telemetry and the end-of-tick
  * marker carrying the SysTick counts cfw_tick took. The target's own clock decides nothing. */
+#include <math.h>
 #include <stddef.h>
 #include <string.h>
 
@@ -13,6 +14,7 @@
 #include "slcan.h"
 
 #define RX_MAX 16u
+#define SINGLE (sizeof(fw_real) == sizeof(float)) /* as cfw.c: sinf / cosf in single precision */
 
 typedef struct {
     fw_real phi_meas, phi_dot_hat, u_cmd, x_meas, x_dot_hat;
@@ -26,7 +28,7 @@ static union {
 static cfw_frame_t rx[RX_MAX];
 static uint32_t n_rx, ticks;
 static double rx_time;
-static int have_rx_time, ready;
+static int have_rx_time, ready, echo;
 
 static uint32_t get_u32(const uint8_t *d) {
     return (uint32_t)d[0] | (uint32_t)d[1] << 8 | (uint32_t)d[2] << 16 | (uint32_t)d[3] << 24;
@@ -90,7 +92,7 @@ static void reserved(uint32_t id, const uint8_t *data, uint32_t len) {
         return;
     }
     uint32_t need = (id == PIL_ID_INFO || id == PIL_ID_DUMP) ? 0u : id == PIL_ID_INIT ? 4u
-                  : id == PIL_ID_FAULT_TEST ? 6u : 8u;
+                  : id == PIL_ID_FAULT_TEST ? 6u : id == PIL_ID_ECHO ? 1u : 8u;
     if (len != need) {
         error(PIL_ERR_BAD_LENGTH, id);
         return;
@@ -121,6 +123,17 @@ static void reserved(uint32_t id, const uint8_t *data, uint32_t len) {
     case PIL_ID_DUMP:
         dump();
         break;
+    case PIL_ID_ECHO:
+        echo = data[0] != 0u;
+        break;
+    case PIL_ID_MATH: { /* the C library's sin and cos as the core calls them (sinf / cosf in single precision) */
+        fw_real x = (fw_real)get_double(data);
+        fw_real v[2] = {SINGLE ? (fw_real)sinf((float)x) : (fw_real)sin((double)x),
+                        SINGLE ? (fw_real)cosf((float)x) : (fw_real)cos((double)x)};
+        slcan_send(PIL_ID_MATH_SIN, 1, (const uint8_t *)&v[0], (uint32_t)sizeof(fw_real));
+        slcan_send(PIL_ID_MATH_COS, 1, (const uint8_t *)&v[1], (uint32_t)sizeof(fw_real));
+        break;
+    }
     case PIL_ID_FAULT_TEST:
         if (memcmp(data, "FAULT!", 6) == 0) (void)*(volatile uint32_t *)0xF0000000u; /* no memory there */
         break;
@@ -133,6 +146,10 @@ static void reserved(uint32_t id, const uint8_t *data, uint32_t len) {
 static void on_frame(uint32_t id, int extended, const uint8_t *data, uint32_t len) {
     if (extended && id >= PIL_ID_PARAMS) {
         reserved(id, data, len);
+        return;
+    }
+    if (echo) {
+        slcan_send(id, extended, data, len);
         return;
     }
     if (!have_rx_time) {

@@ -1,0 +1,315 @@
+"""Processor-in-the-loop: the C firmware as Cortex-M4F machine code in QEMU's mps2-an386, over python-can's slcan.
+
+The SLCAN responder is checked against python-can's own driver (what it sends at open and close, the version
+and serial number queries, frames of every length both ways, malformed lines refused with BELL); a lockstep run
+against the same run on the host's C firmware (the same code compiled for x86-64, an independent compiler and
+C library); the image's sizes against arm-none-eabi-size; the exit paths (no QEMU, a target that stops
+answering, a HardFault, signals) by looking for the QEMU process afterwards.
+"""
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from controller.pil import image
+from controller.pil.target import QEMU, QemuTarget
+
+pytestmark = pytest.mark.skipif(
+    shutil.which(QEMU) is None or image.missing_toolchain() is not None,
+    reason="needs qemu-system-arm and gcc-arm-none-eabi with libnewlib-arm-none-eabi (Debian packages)")
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _qemu_pids() -> set[int]:
+    out = subprocess.run(["pgrep", "-x", QEMU], capture_output=True, text=True).stdout
+    return {int(p) for p in out.split()}
+
+
+def _alive(pid: int) -> bool:
+    """Running, not a zombie waiting for its parent."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+@pytest.fixture()
+def link():
+    """A target running the double image and python-can's slcan driver on its UART."""
+    import can
+    from controller.pil.link import open_slcan
+
+    with QemuTarget(image.build_image("double")) as target:
+        bus = open_slcan(target)
+        try:
+            yield target, bus, can
+        finally:
+            bus.shutdown()
+
+
+def _raw_lines(bus, n: int, timeout: float = 2.0) -> list[bytes]:
+    """n reply lines read straight from the serial port (python-can drops the acknowledgements)."""
+    port, buf, lines = bus.serialPortOrig, b"", []
+    deadline = time.monotonic() + timeout
+    while len(lines) < n and time.monotonic() < deadline:
+        buf += port.read(1)
+        if buf.endswith((b"\r", b"\a")):
+            lines.append(buf)
+            buf = b""
+    return lines
+
+
+def test_the_responder_answers_what_python_can_asks(link):
+    target, bus, can = link
+    assert bus.get_version(1.0) == (10, 13)
+    assert bus.get_serial_number(1.0) == "QM4F"
+    port = bus.serialPortOrig
+    port.reset_input_buffer()
+    # python-can's open and close sequence, Lawicel's answers: CR for a command it took
+    for cmd in (b"C", b"S8", b"", b"O", b"C", b"L", b"C", b"O"):
+        port.write(cmd + b"\r")
+        assert _raw_lines(bus, 1) == [b"\r"], cmd
+    port.write(b"F\r")
+    assert _raw_lines(bus, 1) == [b"F00\r"]
+    # malformed lines and what a classic-CAN adapter does not do: BELL
+    for bad in (b"t12", b"t1239", b"t12310", b"t80000", b"T2000000000", b"t1232AABBCC", b"tXYZ0", b"d1230",
+                b"Q", b"S", b"S99", b"x" * 60):
+        port.write(bad + b"\r")
+        assert _raw_lines(bus, 1) == [b"\a"], bad
+
+
+@pytest.mark.parametrize("extended", [False, True])
+def test_frames_of_every_length_go_both_ways(link, extended):
+    """Echo mode sends each frame back as the firmware's own t / T line: python-can's send, the responder's parser,
+    its formatter and python-can's receive, for every length 0..8 and IDs at the ends of the range."""
+    from controller.pil.link import ID_ECHO
+
+    target, bus, can = link
+    rng = random.Random(7)
+    bus.send(can.Message(arbitration_id=ID_ECHO, data=b"\x01", is_extended_id=True))
+    ids = [0, 1, 0x7FF, 0x123] if not extended else [0, 0x800, 0x1FFEFFFF, 0x12345678]
+    for can_id in ids:
+        for n in range(9):
+            data = bytes(rng.randrange(256) for _ in range(n))
+            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended))
+            msg = bus.recv(2.0)
+            assert msg is not None, (can_id, n)
+            assert (msg.arbitration_id, msg.is_extended_id, bytes(msg.data), msg.dlc) == (can_id, extended, data, n)
+    # closed, the responder refuses frames (BELL) and sends nothing back
+    bus.close()
+    port = bus.serialPortOrig
+    assert _raw_lines(bus, 1) == [b"\r"]
+    bus.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+    assert _raw_lines(bus, 1) == [b"\a"]
+    port.write(b"O\r")
+    assert _raw_lines(bus, 1) == [b"\r"]
+
+
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_image_sizes_match_arm_none_eabi_size(precision):
+    """text / data / bss from the ELF's section headers, checked against the toolchain's own size tool (Berkeley
+    format, which counts the stack section in bss)."""
+    elf = image.build_image(precision)
+    sizes = image.image_sizes(elf)
+    out = subprocess.run(["arm-none-eabi-size", str(elf)], capture_output=True, text=True, check=True).stdout
+    text, data, bss = (int(v) for v in out.splitlines()[1].split()[:3])
+    assert (sizes.text_bytes, sizes.data_bytes, sizes.bss_bytes + sizes.stack_bytes) == (text, data, bss)
+    assert sizes.stack_bytes == 0x2000 and sizes.text_bytes > 10_000
+
+
+def test_the_image_is_cached_and_a_damaged_one_rebuilt():
+    elf = image.build_image("float")
+    assert image.build_image("float") == elf
+    good = elf.read_bytes()
+    elf.write_bytes(good[:-1] + bytes([good[-1] ^ 1]))
+    assert image.cached_image("float") is None  # its SHA-256 no longer matches: never run
+    assert image.build_image("float").read_bytes() == good  # rebuilt, the same bytes (a reproducible build)
+
+
+def _run(tmp_path, name, firmware, *overrides, fmu_path=None):
+    from hil.rig.master import run_scenario
+    from hil.rig.scenario import load_scenario
+
+    sc = load_scenario(None, ["run.progress=false", "record.rerun=false", f"controller.firmware={firmware}",
+                              *overrides])
+    return run_scenario(sc, tmp_path / name, fmu_path=fmu_path)
+
+
+def test_a_lockstep_run_on_the_target_repeats_the_host_build(fmu_path, tmp_path):
+    """2 s of the default scenario on the emulated Cortex-M4F (double precision: soft-float on the M4, the
+    hardware's SSE2 on the host, both IEEE 754 and correctly rounded; newlib's sin and cos against glibc's)
+    against the host build of the same C firmware: the trace and the CAN log byte for byte. The target's
+    report: sizes, stack, instructions per tick (from its SysTick, -icount shift=0)."""
+    pil = _run(tmp_path, "pil", "qemu-m4", "run.duration_s=2.0", fmu_path=fmu_path)
+    sil = _run(tmp_path, "sil", "c", "run.duration_s=2.0", fmu_path=fmu_path)
+    for name in ("trace.csv", "can.blf"):
+        assert (tmp_path / "pil" / name).read_bytes() == (tmp_path / "sil" / name).read_bytes(), name
+    assert pil.metrics["firmware"] == sil.metrics["firmware"]
+    tg = pil.metrics["target"]
+    assert tg["board"] == "mps2-an386" and tg["ticks"] == pil.metrics["controller_ticks"] == 2000
+    assert 0 < tg["stack_bytes_max"] < tg["stack_bytes"]
+    # soft-float double arithmetic: thousands of instructions a tick, a fraction of a 1 ms tick at 168 MHz
+    assert 1000 < tg["instructions_per_tick_mean"] <= tg["instructions_per_tick_max"] < 168_000
+    assert tg["instructions_per_tick_max"] % tg["instructions_resolution"] == 0
+    assert tg["hardfault"] is None and tg["rx_overruns"] == 0
+
+
+def test_a_hardfault_reaches_the_summary_and_the_firmware_falls_silent(fmu_path, tmp_path, monkeypatch):
+    """At tick 200 the target is made to read unmapped memory: its HardFault handler reports the stacked pc and
+    the fault status over the UART; the run goes on without the controller (the driver's watchdog zeroes the
+    force) and the summary names the fault."""
+    from controller.pil.link import QemuFirmware
+    from hil.cli.run import summary
+
+    tick = QemuFirmware.tick
+
+    def faulting_tick(self, t):
+        if self.ticks == 200 and self.hardfault is None:
+            self.fault_test()
+        return tick(self, t)
+
+    monkeypatch.setattr(QemuFirmware, "tick", faulting_tick)
+    res = _run(tmp_path, "fault", "qemu-m4-float", "run.duration_s=0.4", fmu_path=fmu_path)
+    hf = res.metrics["target"]["hardfault"]
+    assert hf is not None and hf["tick"] == 201
+    assert hf["cfsr"] & 0x8200 == 0x8200 and hf["fault_address"] == 0xF0000000  # precise bus fault, BFAR valid
+    assert hf["hfsr"] & 0x40000000  # FORCED: escalated to HardFault
+    assert res.metrics["watchdog_trips"] >= 1
+    line = next(ln for ln in summary(res.metrics).splitlines() if "TARGET HARDFAULT" in ln)
+    assert f"at tick 201" in line and f"pc 0x{hf['pc']:08X}" in line and "CFSR 0x00008200" in line
+
+
+def _cli(*args, env=None, **kw):
+    return subprocess.Popen([sys.executable, "-m", "hil.cli.main", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, **kw)
+
+
+def _which_without(*missing):
+    real = shutil.which
+    return lambda name, *a, **k: None if name in missing else real(name, *a, **k)
+
+
+def test_no_qemu_is_one_error_line_naming_the_package(tmp_path, monkeypatch, capsys):
+    from controller.pil import target
+    from hil.cli.main import main
+
+    monkeypatch.setattr(target.shutil, "which", _which_without(QEMU))
+    assert main(["run", "--set", "controller.firmware=qemu-m4", "--quiet", "--out", str(tmp_path / "run")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "'qemu-system-arm' is not on PATH (Debian package " \
+        "qemu-system-arm)" in lines[0], lines
+    assert not (tmp_path / "run" / "trace.csv").exists()
+
+
+def test_no_cross_compiler_is_one_error_line_naming_the_package(tmp_path, monkeypatch, capsys):
+    """No image in the cache yet and no arm-none-eabi-gcc."""
+    from hil.cli.main import main
+
+    monkeypatch.setattr(image, "cached_image", lambda precision: None)
+    monkeypatch.setattr(image.shutil, "which", _which_without("arm-none-eabi-gcc"))
+    assert main(["run", "--set", "controller.firmware=qemu-m4-float", "--quiet", "--out", str(tmp_path / "run")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "(Debian package gcc-arm-none-eabi)" in lines[0], lines
+    assert not (tmp_path / "run" / "trace.csv").exists()
+
+
+def test_realtime_pil_is_refused_by_name():
+    from hil.errors import ConfigError
+    from hil.rig.scenario import load_scenario
+
+    with pytest.raises(ConfigError, match=r"'run.mode' \('realtime'\) with controller.firmware 'qemu-m4'"):
+        load_scenario(None, ["controller.firmware=qemu-m4", "run.mode=realtime"])
+
+
+def _started_qemu(before: set[int], timeout: float = 30.0) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        new = _qemu_pids() - before
+        if new:
+            return new.pop()
+        time.sleep(0.05)
+    raise AssertionError("no QEMU process started")
+
+
+def test_a_target_that_stops_answering_ends_the_run_naming_port_and_tick(tmp_path):
+    """QEMU stopped (SIGSTOP) mid-run: within ANSWER_S the run ends with one error line naming the port and the
+    last tick, exit 3, its files written, and the stopped QEMU is gone."""
+    before = _qemu_pids()
+    out = tmp_path / "run"
+    proc = _cli("run", "--set", "controller.firmware=qemu-m4-float", "--set", "run.duration_s=5",
+                "--set", "record.rerun=false", "--quiet", "--out", str(out))
+    pid = _started_qemu(before)
+    time.sleep(3.0)  # boot and some ticks
+    os.kill(pid, signal.SIGSTOP)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=60)
+    assert time.monotonic() - t0 < 10.0
+    lines = err.strip().splitlines()
+    assert proc.returncode == 3, err
+    assert len(lines) == 1 and lines[0].startswith("error: bufsocket://127.0.0.1:"), err
+    assert "stopped answering" in lines[0] and "after tick" in lines[0], err
+    last_tick = int(lines[0].split("after tick ")[1].split()[0])
+    assert last_tick > 0
+    trace = (out / "trace.csv").read_text().splitlines()
+    assert len(trace) == 1 + last_tick  # the header and every tick the target answered
+    assert (out / "metrics.json").exists()
+    assert not _alive(pid)
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_no_qemu_outlives_a_signalled_run(tmp_path, sig, code):
+    before = _qemu_pids()
+    out = tmp_path / "run"
+    proc = _cli("run", "--set", "controller.firmware=qemu-m4-float", "--set", "run.duration_s=5",
+                "--set", "record.rerun=false", "--quiet", "--out", str(out))
+    pid = _started_qemu(before)
+    time.sleep(2.5)
+    proc.send_signal(sig)
+    proc.communicate(timeout=60)
+    assert proc.returncode == code
+    assert (out / "trace.csv").exists() and (out / "metrics.json").exists()
+    assert not _alive(pid)
+
+
+def test_no_qemu_outlives_a_killed_rig():
+    """SIGKILL leaves no cleanup to the rig: the kernel's parent-death signal ends QEMU."""
+    before = _qemu_pids()
+    code = ("import sys; from controller.pil import image; from controller.pil.target import QemuTarget; "
+            "t = QemuTarget(image.build_image('float')); print(t.pid, flush=True); sys.stdin.read()")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True)
+    pid = int(proc.stdout.readline())
+    assert pid in _qemu_pids() - before and _alive(pid)
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 5
+    while _alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(pid)
+
+
+def test_two_targets_at_once_use_different_ports():
+    from controller.pil.link import ID_INFO, ID_INFO_REPLY, open_slcan
+    import can
+
+    elf = image.build_image("float")
+    with QemuTarget(elf) as a, QemuTarget(elf) as b:
+        assert a.port != b.port
+        buses = [open_slcan(a), open_slcan(b)]
+        try:
+            for bus in buses:
+                bus.send(can.Message(arbitration_id=ID_INFO, is_extended_id=True))
+                msg = bus.recv(2.0)
+                assert msg is not None and msg.arbitration_id == ID_INFO_REPLY
+        finally:
+            for bus in buses:
+                bus.shutdown()
