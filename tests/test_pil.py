@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from controller.pil import image
@@ -25,6 +26,7 @@ from controller.pil.target import QEMU, QemuTarget
 pytestmark = pytest.mark.skipif(
     shutil.which(QEMU) is None or image.missing_toolchain() is not None,
     reason="needs qemu-system-arm and gcc-arm-none-eabi with libnewlib-arm-none-eabi (Debian packages)")
+pytest.importorskip("serial", reason="pyserial (python-can[serial]) is not installed: pip install -e .")
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -228,6 +230,10 @@ def test_realtime_pil_is_refused_by_name():
 
     with pytest.raises(ConfigError, match=r"'run.mode' \('realtime'\) with controller.firmware 'qemu-m4'"):
         load_scenario(None, ["controller.firmware=qemu-m4", "run.mode=realtime"])
+    from hil.realtime.nodes import run_controller_node
+
+    with pytest.raises(ConfigError, match=r"'controller.firmware' \('qemu-m4-float'\): the controller node"):
+        run_controller_node(load_scenario(None, ["controller.firmware=qemu-m4-float"]), bus=None)
 
 
 def _started_qemu(before: set[int], timeout: float = 30.0) -> int:
@@ -313,3 +319,99 @@ def test_two_targets_at_once_use_different_ports():
         finally:
             for bus in buses:
                 bus.shutdown()
+
+
+def _host_libm(precision: str, x: float) -> tuple[float, float]:
+    import ctypes
+    import ctypes.util
+
+    libm = ctypes.CDLL(ctypes.util.find_library("m"))
+    real = ctypes.c_double if precision == "double" else ctypes.c_float
+    out = []
+    for name in (("sin", "cos") if precision == "double" else ("sinf", "cosf")):
+        fn = getattr(libm, name)
+        fn.argtypes, fn.restype = [real], real
+        out.append(fn(x))
+    return out[0], out[1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("firmware, precision", [("qemu-m4", "double"), ("qemu-m4-float", "float")])
+def test_sil_against_pil_over_the_default_run(fmu_path, tmp_path, firmware, precision):
+    """10 s of the default scenario on the target against its SIL twin (metrics.json sil_difference, from the
+    twin run in-process, checked here against a second twin run through the files): identical up to a first
+    differing tick, where the target's own sin / cos (newlib) of that tick's measured angle differ from the
+    host's (glibc); the pendulum stabilises on the target with settling times within 1 % of SIL."""
+    from hil.outputs.recorder import read_trace
+    from hil.rig.wiring import make_firmware
+    from hil.rig.scenario import load_scenario
+
+    pil = _run(tmp_path, "pil", firmware, fmu_path=fmu_path)
+    sil = _run(tmp_path, "sil", "c" if precision == "double" else "c-float", fmu_path=fmu_path)
+    m, diff = pil.metrics, pil.metrics["sil_difference"]
+    assert diff["against"] == ("c" if precision == "double" else "c-float") and diff["ticks"] == 10_000
+    a, b = read_trace(tmp_path / "pil" / "trace.csv"), read_trace(tmp_path / "sil" / "trace.csv")
+    columns = [c for c in a if c != "t"]
+    differs = {c: np.flatnonzero(a[c].view(np.uint64) != b[c].view(np.uint64)) for c in columns}
+    assert diff["identical"] == (not any(d.size for d in differs.values()))
+    for c in columns:  # the metrics' figures are the files' figures
+        first = int(differs[c][0]) if differs[c].size else None
+        assert diff["columns"][c]["first_tick"] == first, c
+        assert diff["columns"][c]["max_abs"] == pytest.approx(float(np.max(np.abs(a[c] - b[c]))), abs=0.0), c
+    assert m["stabilized"] and sil.metrics["stabilized"]
+    for key in ("settling_time_phi_s", "settling_time_x_s"):
+        assert m[key] == pytest.approx(sil.metrics[key], rel=0.01), key
+        assert diff[key] == sil.metrics[key]
+    if diff["identical"]:
+        return
+    k = min(int(d[0]) for d in differs.values() if d.size)
+    # the first difference is in the firmware's arithmetic (its outputs), not in the plant, which is the same
+    assert all(a[c][k] == b[c][k] for c in ("x", "x_dot", "phi", "phi_dot", "phi_meas")), k
+    phi = float(a["phi_meas"][k])
+    sc = load_scenario(None, [f"controller.firmware={firmware}"])
+    fw = make_firmware(sc, lambda: 0.0)
+    try:
+        target = fw.libm(phi)
+    finally:
+        fw.close()
+    host = _host_libm(precision, phi)
+    print(f"{firmware}: first difference at tick {k} (t = {a['t'][k]:.4f} s); sin, cos of phi_meas = {phi!r}: "
+          f"target {target}, host {host}; largest per column: "
+          f"{ {c: diff['columns'][c]['max_abs'] for c in columns} }")
+    assert target != host
+
+
+@pytest.mark.slow
+def test_the_interlock_trips_on_the_target(fmu_path, tmp_path):
+    """Too little force to hold the pendulum: the target's firmware latches FAULT on phi as the host's does."""
+    pil = _run(tmp_path, "pil", "qemu-m4-float", "run.duration_s=2.0", "actuator.u_max=2.0", fmu_path=fmu_path)
+    sil = _run(tmp_path, "sil", "c-float", "run.duration_s=2.0", "actuator.u_max=2.0", fmu_path=fmu_path)
+    fw = pil.metrics["firmware"]
+    assert fw["state"] == "fault" and fw["fault_reason"] == "phi" and fw["trips"] == 1
+    assert fw["fault_time_s"] == pytest.approx(sil.metrics["firmware"]["fault_time_s"], abs=0.01)
+    assert pil.metrics["target"]["hardfault"] is None
+
+
+def test_a_port_taken_before_qemu_binds_it_is_replaced(monkeypatch):
+    """The kernel's free port can be taken by another process before QEMU binds it: QEMU exits, another port."""
+    import socket
+
+    from controller.pil import target
+    from hil.rig.scenario import load_scenario
+    from hil.rig.wiring import make_firmware
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    ports = iter([taken.getsockname()[1]])
+    real = target.free_port
+    monkeypatch.setattr(target, "free_port", lambda: next(ports, None) or real())
+    try:
+        fw = make_firmware(load_scenario(None, ["controller.firmware=qemu-m4-float"]), lambda: 0.0)
+        try:
+            assert fw.target.port != taken.getsockname()[1]
+            assert len(fw.tick(0.0005)) == 2  # ForceCommand and the first ControllerStatus
+        finally:
+            fw.close()
+    finally:
+        taken.close()

@@ -111,20 +111,28 @@ class QemuFirmware:
         self.ticks = 0
         self.last_t = math.nan
         self.systick_counts: list[int] = []
+        self.round_trip_s: list[float] = []  # wall time of each tick's exchange
         self.stack_used: int | None = None
         self.rx_overruns: int | None = None
         self.hardfault: dict[str, int] | None = None
         self.lost: str | None = None
         self._dumped = False
         self.bus: Any = None
-        self.target = QemuTarget(self.elf, icount=True)
-        self.url = f"bufsocket://127.0.0.1:{self.target.port}"
-        try:
-            self._connect(BOOT_S)
-            self._initialise()
-        except BaseException:
-            self.close()
-            raise
+        for attempt in range(3):  # another process may take the free port before QEMU binds it: another port
+            self.target = QemuTarget(self.elf, icount=True)
+            self.url = f"bufsocket://127.0.0.1:{self.target.port}"
+            try:
+                self._connect(BOOT_S)
+                self._initialise()
+                break
+            except TargetLostError:
+                exited = not self.target.alive()  # QEMU could not bind its port (or failed otherwise)
+                self.close()
+                if not exited or attempt == 2:
+                    raise
+            except BaseException:
+                self.close()
+                raise
 
     # --- the link -------------------------------------------------------------------------------------------
     def _connect(self, boot_s: float) -> None:
@@ -212,10 +220,13 @@ class QemuFirmware:
             return []
         self._dumped = False
         self.last_t = t
+        t0 = time.perf_counter()
         try:
             return self._tick(t)
         except _HardFault:
             return []
+        finally:
+            self.round_trip_s.append(time.perf_counter() - t0)
 
     def _tick(self, t: float) -> list[tuple[int, bytes]]:
         for can_id, data, t_rx in self._pending:
@@ -309,6 +320,11 @@ class QemuFirmware:
         """metrics.json ``target``: the board, the image's sizes, the stack's high-water mark, instructions."""
         counts = self.systick_counts
         ipt = [c * INSTRUCTIONS_PER_SYSTICK for c in counts]
+        rt = sorted(self.round_trip_s)
+
+        def pct(q: float) -> float | None:
+            return rt[min(len(rt) - 1, int(q * len(rt)))] if rt else None
+
         return {"board": image.BOARD, "cpu": image.CPU, "precision": self.precision,
                 "text_bytes": self.sizes.text_bytes, "data_bytes": self.sizes.data_bytes,
                 "bss_bytes": self.sizes.bss_bytes, "stack_bytes": self.sizes.stack_bytes,
@@ -317,7 +333,9 @@ class QemuFirmware:
                 "instructions_per_tick_mean": sum(ipt) / len(ipt) if ipt else None,
                 "instructions_resolution": INSTRUCTIONS_PER_SYSTICK,
                 "ticks": self.ticks, "rx_overruns": self.rx_overruns, "hardfault": self.hardfault,
-                "lost": self.lost}
+                "lost": self.lost, "port": self.url,
+                # wall clock: the link's speed, not the firmware's (they vary from run to run)
+                "round_trip_p50_s": pct(0.5), "round_trip_p99_s": pct(0.99), "round_trip_max_s": rt[-1] if rt else None}
 
     def libm(self, x: float) -> tuple[float, float]:
         """The target C library's sin and cos of x as the core calls them (sinf / cosf of float(x) in single
@@ -360,7 +378,9 @@ def open_slcan(target: QemuTarget, boot_s: float = BOOT_S) -> Any:
         raise TargetLostError(url, f"cannot open the link: {exc}") from exc
     try:
         while bus.get_version(0.05) == (None, None):
-            if time.monotonic() > deadline or not target.alive():
+            if not target.alive():
+                raise TargetLostError(url, f"QEMU exited with code {target.proc.returncode}")
+            if time.monotonic() > deadline:
                 raise TargetLostError(url, f"no answer to SLCAN V within {boot_s:g} s")
         bus.open()
     except BaseException:

@@ -14,6 +14,7 @@ BENCHMARKS = {
     "bus": "codec per frame pair, channel overhead per frame, python-can virtual bus send/receive",
     "rig": "the default scenario in lockstep against simulate_fmu, start-up time, real-time lateness",
     "realtime": "real time at 1 kHz with full recording and with recording off: late ticks, lateness, load",
+    "pil": "a 10 s lockstep processor-in-the-loop run (QEMU) against its host twin: wall time, round trip, instructions",
     "sweep": "a sweep run against simulate_fmu, runs/s on 1 and 2 Dask workers, the sweep machinery's overhead",
 }
 
