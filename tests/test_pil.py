@@ -224,12 +224,19 @@ def test_no_cross_compiler_is_one_error_line_naming_the_package(tmp_path, monkey
     assert not (tmp_path / "run" / "trace.csv").exists()
 
 
-def test_realtime_pil_is_refused_by_name():
+def test_realtime_pil_faster_than_the_link_holds_is_refused_with_the_reason():
     from hil.errors import ConfigError
-    from hil.rig.scenario import load_scenario
+    from hil.rig.scenario import PIL_REALTIME_MIN_PERIOD_S, load_scenario
 
-    with pytest.raises(ConfigError, match=r"'run.mode' \('realtime'\) with controller.firmware 'qemu-m4'"):
-        load_scenario(None, ["controller.firmware=qemu-m4", "run.mode=realtime"])
+    for key in ("sensor.period_s", "controller.period_s"):
+        other = "controller.period_s" if key == "sensor.period_s" else "sensor.period_s"
+        with pytest.raises(ConfigError, match=rf"'{key}' \(0.001\) is too fast for real-time processor-in-the-"
+                                              r"loop: QEMU's UART takes one byte per pass"):
+            load_scenario(None, ["controller.firmware=qemu-m4", "run.mode=realtime", f"{key}=0.001",
+                                 f"{other}=0.002"])
+    ok = [f"sensor.period_s={PIL_REALTIME_MIN_PERIOD_S}", f"controller.period_s={PIL_REALTIME_MIN_PERIOD_S}"]
+    load_scenario(None, ["controller.firmware=qemu-m4", "run.mode=realtime", *ok])
+    load_scenario(None, ["controller.firmware=c", "run.mode=realtime"])  # the host firmwares keep 1 ms
     from hil.realtime.nodes import run_controller_node
 
     with pytest.raises(ConfigError, match=r"'controller.firmware' \('qemu-m4-float'\): the controller node"):
@@ -415,3 +422,26 @@ def test_a_port_taken_before_qemu_binds_it_is_replaced(monkeypatch):
             fw.close()
     finally:
         taken.close()
+
+
+@pytest.mark.slow
+def test_realtime_pil_runs_the_target_on_its_systick(tmp_path):
+    """4 s in real time at 5 ms: the target ticks on its own clock (about 800 ticks), the plant node receives
+    its ForceCommands, the run folder is complete, QEMU is gone. Timing figures are the bench's (they need an
+    idle machine): here only what any machine gives."""
+    import json
+
+    before = _qemu_pids()
+    out = tmp_path / "rt"
+    proc = _cli("run", "--set", "run.mode=realtime", "--set", "controller.firmware=qemu-m4-float",
+                "--set", "sensor.period_s=0.005", "--set", "controller.period_s=0.005", "--set", "run.duration_s=4",
+                "--set", "run.spin_s=0", "--set", "run.idle_latency_us=-1", "--set", "record.rerun=false",
+                "--out", str(out))
+    stdout, err = proc.communicate(timeout=120)
+    assert proc.returncode in (0, 1), err
+    m = json.loads((out / "metrics.json").read_text())
+    p = m["pil_realtime"]
+    assert 600 < p["ticks"] + p["ticks_lost"] < 1000
+    assert m["frames_received"] > 0.5 * p["ticks"] and m["firmware"]["frames_ok"] > 0.5 * p["ticks"]
+    assert "target ticks / lost / without a new frame" in stdout
+    assert (out / "trace.csv").exists() and not (_qemu_pids() - before)

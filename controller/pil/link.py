@@ -39,6 +39,8 @@ if "controller.pil" not in serial.protocol_handler_packages:
 ID_PARAMS, ID_INFO, ID_INIT, ID_RXTIME, ID_TICK, ID_DUMP, ID_ECHO, ID_FAULT_TEST = (
     0x1FFF0000, 0x1FFFFF00, 0x1FFFFF01, 0x1FFFFF02, 0x1FFFFF03, 0x1FFFFF04, 0x1FFFFF05, 0x1FFFFF0F)
 ID_MATH, ID_MATH_SIN, ID_MATH_COS = 0x1FFFFF06, 0x1FFFFF84, 0x1FFFFF85
+ID_START, ID_STOP, ID_STOPPED = 0x1FFFFF07, 0x1FFFFF08, 0x1FFFFF86
+TIMER_HZ = 25_000_000  # SysTick and timer 0 of mps2-an386
 ID_INFO_REPLY, ID_INIT_REPLY, ID_END, ID_STACK, ID_ERROR = 0x1FFFFF80, 0x1FFFFF81, 0x1FFFFF82, 0x1FFFFF83, 0x1FFFFF8E
 ID_TICK_TM, ID_DUMP_TM, ID_FAULT = 0x1FFFFF90, 0x1FFFFFA0, 0x1FFFFFF0
 PIL_ERRORS = {1: "a tick before a successful init", 2: "a frame without its arrival time",
@@ -71,7 +73,8 @@ class QemuFirmware:
     """The C firmware on the emulated Cortex-M4F, with the interface of controller.firmware.Firmware.
 
     Parameters are those of ``CFirmware`` (``precision``: "double" or "float"), plus ``elf`` (a prebuilt image,
-    default the cached build). The target starts in the constructor and ends in ``close``.
+    default the cached build) and ``realtime`` (QEMU without -icount, for ``start_realtime``: the firmware then
+    ticks on its own SysTick). The target starts in the constructor and ends in ``close``.
     """
 
     def __init__(self, gains: dict[str, Any], *, law: str = "integrated", observer: str = "hoicd",
@@ -79,7 +82,8 @@ class QemuFirmware:
                  timeout_s: float = 0.02, rearm_frames: int = 10, clock: Any = None,
                  status_period_s: float = 0.1, observer_init: str = "zero", cart_velocity: str = "auto",
                  trip_phi_rad: float = TRIP_PHI_RAD, trip_x_m: float = TRIP_X_M, arm_phi_rad: float = ARM_PHI_RAD,
-                 arm_x_m: float = ARM_X_M, precision: str = "double", elf: Path | None = None) -> None:
+                 arm_x_m: float = ARM_X_M, precision: str = "double", elf: Path | None = None,
+                 realtime: bool = False) -> None:
         why = missing_qemu()  # before any build: the cheapest refusal first
         if why is not None:
             raise BuildError(f"controller.firmware qemu-m4 needs QEMU: {why}")
@@ -118,8 +122,11 @@ class QemuFirmware:
         self.lost: str | None = None
         self._dumped = False
         self.bus: Any = None
+        self.realtime = realtime
+        self.rt_ticks: int | None = None
+        self.rt_lost: int | None = None
         for attempt in range(3):  # another process may take the free port before QEMU binds it: another port
-            self.target = QemuTarget(self.elf, icount=True)
+            self.target = QemuTarget(self.elf, icount=not realtime)
             self.url = f"bufsocket://127.0.0.1:{self.target.port}"
             try:
                 self._connect(BOOT_S)
@@ -336,6 +343,20 @@ class QemuFirmware:
                 "lost": self.lost, "port": self.url,
                 # wall clock: the link's speed, not the firmware's (they vary from run to run)
                 "round_trip_p50_s": pct(0.5), "round_trip_p99_s": pct(0.99), "round_trip_max_s": rt[-1] if rt else None}
+
+    def start_realtime(self, period_s: float, phase: float) -> None:
+        """From the next frame of the rig's on, the firmware ticks on its SysTick every ``period_s``, the first
+        tick ``phase`` periods after that frame's arrival; frames take their arrival time on its timer 0."""
+        period = round(period_s * TIMER_HZ)
+        self._send(ID_START, struct.pack("<II", period, max(1, min(period, round(phase * period)))))
+        self.period_s = period_s
+
+    def stop_realtime(self) -> tuple[int, int]:
+        """Stop ticking: (ticks run, ticks lost: SysTick interrupts that merged while QEMU was descheduled)."""
+        self._send(ID_STOP)
+        self.rt_ticks, self.rt_lost = struct.unpack("<II", self._expect(ID_STOPPED, "answer to STOP").data)
+        self.ticks = self.rt_ticks
+        return self.rt_ticks, self.rt_lost
 
     def libm(self, x: float) -> tuple[float, float]:
         """The target C library's sin and cos of x as the core calls them (sinf / cosf of float(x) in single

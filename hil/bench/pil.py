@@ -3,7 +3,10 @@
 Prints the wall time of a PIL run (the C firmware on QEMU's mps2-an386, over python-can's slcan driver) and of
 its SIL twin (the host build, same precision) with their ratio, the per-tick round trip over the link (p50 /
 p99 / max), the start-up of the target (QEMU to the firmware's parameters taken) and the instructions per tick
-the target counted. Real-time PIL is not implemented (the rig refuses it), so there is no lateness to measure.
+the target counted; then real-time PIL (the target ticking on its SysTick, the plant node on the wall clock)
+at each period tried, faster ones than the rig accepts included: the target's ticks, those lost (SysTick
+interrupts merged while QEMU was descheduled) and those that found no new encoder frame (a frame late or lost on
+the link), against the 0.1 % the rig's limit (hil.rig.scenario.PIL_REALTIME_MIN_PERIOD_S) is set by.
 """
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ import argparse
 import time
 
 from hil.rig.master import run_scenario
-from hil.rig.scenario import load_scenario
+from hil.rig.scenario import Scenario, load_scenario
 
 TWINS = {"qemu-m4-float": "c-float", "qemu-m4": "c"}
 
@@ -20,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds of each run (default 10)")
     p.add_argument("--firmware", choices=[*TWINS, "both"], default="qemu-m4-float",
                    help="the PIL firmware to time (default qemu-m4-float; both: each precision)")
+    p.add_argument("--realtime-s", type=float, default=60.0, help="length of each real-time run (0 = skip)")
+    p.add_argument("--periods", default="0.001,0.0015,0.002,0.003",
+                   help="sensor and controller periods of the real-time runs, comma-separated seconds")
 
 
 def _timed(firmware: str, duration: float) -> tuple[float, dict]:
@@ -54,7 +60,30 @@ def run(args: argparse.Namespace) -> int:
               f"{m['controller_ticks'] and 1e3 * args.duration / m['controller_ticks']:.3g} ms tick)")
         print(f"  image text / data / bss / stack max: {tg['text_bytes']} / {tg['data_bytes']} / {tg['bss_bytes']} / "
               f"{tg['stack_bytes_max']} B")
-    print("real-time PIL: not implemented (run.mode = realtime with a qemu firmware is refused; docs/pil.md)")
+    if args.realtime_s > 0:
+        for period in (float(v) for v in args.periods.split(",")):
+            _realtime(period, args.realtime_s)
     with open("/proc/loadavg") as f:
         print(f"load average after: {' '.join(f.read().split()[:3])}")
     return 0
+
+
+def _realtime(period: float, duration: float) -> None:
+    """One real-time PIL run at a period, the rig's limit on it lifted (the scenario built past validation)."""
+    from hil.rig.pil import run_realtime
+
+    base = load_scenario(None, ["run.mode=realtime", "controller.firmware=qemu-m4-float", f"run.duration_s={duration}",
+                                "run.spin_s=0", "run.idle_latency_us=-1", "record.rerun=false",
+                                "controller.timeout_s=0.05", "actuator.watchdog_s=0.05", "run.progress=false",
+                                "sensor.period_s=0.005", "controller.period_s=0.005"])
+    values = base.as_dict()
+    values["sensor"]["period_s"] = values["controller"]["period_s"] = period
+    with open("/proc/loadavg") as f:
+        load = " ".join(f.read().split()[:3])
+    m = run_realtime(Scenario(values, "bench"), None).metrics
+    p = m["pil_realtime"]
+    steal = (m.get("realtime_setup") or {}).get("cpu_steal_s")
+    print(f"real-time PIL, {period * 1e3:g} ms, {duration:g} s: {p['ticks']} target ticks, {p['ticks_lost']} lost, "
+          f"{p['ticks_without_new_frame']} without a new frame: {100 * p['late_or_lost_fraction']:.3f} % late or lost "
+          f"(<= 0.1 % holds); EncoderAngle sent {m['frames_sent']}, ForceCommand received {m['frames_received']}; "
+          f"stabilized {m['stabilized']}; load {load}, steal {steal if steal is None else f'{steal:.3f} s'}")

@@ -50,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
         print(scenario.to_toml(), end="")
         return 0
     out = args.out or Path("logs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    if scenario["run.mode"] == "realtime" and scenario["controller.firmware"].startswith("qemu-"):
+        return _run_realtime_pil(args, scenario, out)
     with outputs.claim_out_dir(out, overwrite=args.overwrite):  # locked until the files are finished
         result = run_scenario(scenario, out, progress=(not args.quiet) and scenario["run.progress"])
         outcomes = verdict(scenario, result.metrics, args.junit, suite=f"run {scenario.source}")
@@ -131,6 +133,30 @@ def timing_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
     if m.get("log_overflows"):
         rows.append(("CAN log frames lost (pipe full)", str(m["log_overflows"])))
     return rows
+
+
+def _run_realtime_pil(args: argparse.Namespace, scenario: Any, out: Path) -> int:
+    """Real-time processor-in-the-loop: the plant node against the target ticking on its SysTick (hil.rig.pil)."""
+    from hil.rig.pil import run_realtime
+
+    with outputs.claim_out_dir(out, overwrite=args.overwrite):
+        res = run_realtime(scenario, out)
+        m = res.metrics
+        outcomes = verdict(scenario, m, args.junit, suite=f"run {scenario.source}")
+    if not args.quiet:
+        p = m["pil_realtime"]
+        rows = [("stabilized", _fmt(m["stabilized"])),
+                ("settling time x / phi (2%)",
+                 f"{_fmt(m['settling_time_x_s'], ' s')} / {_fmt(m['settling_time_phi_s'], ' s')}"),
+                ("EncoderAngle sent / ForceCommand received", f"{m['frames_sent']} / {m['frames_received']}"),
+                ("target ticks / lost / without a new frame",
+                 f"{p['ticks']} / {p['ticks_lost']} / {p['ticks_without_new_frame']}"),
+                ("late or lost", f"{_fmt(p['late_or_lost_fraction'] and 100 * p['late_or_lost_fraction'], ' %')} "
+                                 f"of ticks (target <= 0.1 %)")]
+        print("\n".join([header(scenario), "  real-time PIL: the target ticks on its SysTick"]
+                        + table(rows + timing_rows(m) + target_rows(m)) + verdict_lines(outcomes)))
+    print(f"wrote {out}")
+    return 130 if res.interrupted else exit_code(outcomes)
 
 
 def target_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:

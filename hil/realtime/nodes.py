@@ -311,10 +311,11 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
     HilError
         No valid EncoderAngle frame within ``run.wait_s``.
     """
-    if sc["controller.firmware"].startswith("qemu-"):  # the rig drives a PIL target tick by tick: lockstep only
+    if sc["controller.firmware"].startswith("qemu-"):  # a PIL target ticks in lockstep or on its own clock
         raise ConfigError(f"scenario key 'controller.firmware' ({sc['controller.firmware']!r}): the controller "
-                          f"node runs in real time, and processor-in-the-loop runs in lockstep only (cartpole-hil "
-                          f"run; docs/pil.md)")
+                          f"node ticks the firmware on the host's clock, a processor-in-the-loop target ticks in "
+                          f"lockstep or on its own SysTick: use cartpole-hil run (run.mode = realtime for the "
+                          f"latter; docs/pil.md)")
     layout = FrameLayout.load(codec_config(sc))
     enc_id = layout.encoder_id
     node = _Node("controller", sc, bus, out_dir, stop, {layout.force_id, layout.status_id})

@@ -41,3 +41,36 @@ def sil_difference(scenario: Scenario, trace: Mapping[str, np.ndarray], *, fmu_p
     return {"against": twin_fw, "identical": bool(same), "ticks": int(t.size), "columns": columns,
             "settling_time_phi_s": twin.metrics["settling_time_phi_s"],
             "settling_time_x_s": twin.metrics["settling_time_x_s"]}
+
+
+def run_realtime(scenario: Scenario, out_dir: Path | None, *, fmu_path: Path | None = None) -> Any:
+    """Real-time PIL: the target ticks on its own SysTick at controller.period_s (QEMU without -icount), the
+    plant node runs on the wall clock and talks to it over the slcan link (hil.realtime.nodes.run_plant_node).
+
+    Returns the plant node's result, its metrics with ``target`` and ``pil_realtime`` (the target's ticks, the
+    ticks lost, the ticks that found no new encoder frame, and their share), written to metrics.json.
+    """
+    from hil.outputs import files
+    from hil.outputs.recorder import write_metrics
+    from hil.realtime.nodes import run_plant_node
+    from hil.rig.wiring import make_firmware
+
+    fw = make_firmware(scenario, lambda: 0.0)
+    try:
+        fw.start_realtime(scenario["controller.period_s"], scenario["controller.phase"])
+        res = run_plant_node(scenario, fw.bus, out_dir=out_dir, fmu_path=fmu_path)
+        ticks, lost = fw.stop_realtime()
+        counters = fw.counters()
+        stale = counters["e2e_status"]["nonewdata"] if counters["e2e_status"] else None
+        m = res.metrics
+        m["firmware"] = counters
+        m["target"] = fw.target_metrics()
+        m["pil_realtime"] = {
+            "period_s": scenario["controller.period_s"], "ticks": ticks, "ticks_lost": lost,
+            "ticks_without_new_frame": stale, "force_commands_received": m["frames_received"],
+            "late_or_lost_fraction": ((lost + (stale or 0)) / (ticks + lost)) if ticks + lost else None}
+    finally:
+        fw.close()
+    if out_dir is not None:
+        files.write_atomic(Path(out_dir) / "metrics.json", lambda tmp: write_metrics(tmp, m))
+    return res

@@ -466,6 +466,9 @@ def _apply(values: dict[str, dict[str, Any]], flat: Mapping[str, Any], base: Pat
         values[section][key] = _coerce(dotted, SCHEMA[section][key], value, base)
 
 
+PIL_REALTIME_MIN_PERIOD_S = 0.002  # the fastest sensor and controller period real-time PIL held (docs/pil.md)
+
+
 def _check_consistency(v: dict[str, dict[str, Any]]) -> None:
     """Combinations of keys that cannot work, refused naming both keys and their values."""
     run, plant, sensor, act, bus, ctl = (v[s] for s in ("run", "plant", "sensor", "actuator", "bus", "controller"))
@@ -503,10 +506,13 @@ def _check_consistency(v: dict[str, dict[str, Any]]) -> None:
         raise ConfigError(
             f"scenario key 'plant.x0' ({plant['x0']!r}) must lie within plant.track_limit "
             f"({plant['track_limit']!r})")
-    if ctl["firmware"].startswith("qemu-") and run["mode"] != "lockstep":
+    if ctl["firmware"].startswith("qemu-") and run["mode"] == "realtime" and min(ts, tc) < PIL_REALTIME_MIN_PERIOD_S:
+        which = "sensor.period_s" if ts <= tc else "controller.period_s"
         raise ConfigError(
-            f"scenario key 'run.mode' ({run['mode']!r}) with controller.firmware {ctl['firmware']!r}: "
-            f"processor-in-the-loop runs in lockstep only (the rig drives each tick of the target; docs/pil.md)")
+            f"scenario key '{which}' ({min(ts, tc)!r}) is too fast for real-time processor-in-the-loop: QEMU's UART "
+            f"takes one byte per pass of its main loop (about 45 us), so the SLCAN link carries an EncoderAngle "
+            f"line (20 bytes) in about 1 ms; periods under {PIL_REALTIME_MIN_PERIOD_S * 1e3:g} ms built a backlog "
+            f"of late frames (docs/pil.md)")
     _check_envelopes(v)
     if ctl["gains"]:
         _check_gains_plant(ctl["gains"], plant)

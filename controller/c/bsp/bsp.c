@@ -25,6 +25,10 @@
 #define SYST_CVR REG(0xE000E018u)
 #define NVIC_ISER0 REG(0xE000E100u)
 #define SCB_CPACR REG(0xE000ED88u)
+/* CMSDK APB timer 0 */
+#define TIMER0_CTRL REG(0x40000000u)
+#define TIMER0_VALUE REG(0x40000004u)
+#define TIMER0_RELOAD REG(0x40000008u)
 #define SCB_CFSR REG(0xE000ED28u)
 #define SCB_HFSR REG(0xE000ED2Cu)
 #define SCB_MMFAR REG(0xE000ED34u)
@@ -36,18 +40,22 @@ extern uint32_t __data_load, __data_start, __data_end, __bss_start, __bss_end, _
 
 static volatile uint8_t rx_ring[BSP_RX_RING];
 static volatile uint32_t rx_head, rx_tail, rx_overruns;
+static volatile uint32_t systick_ticks, systick_period;
+static uint32_t timer_last;
+static uint64_t timer_high;
 
 void Reset_Handler(void);
 void HardFault_Handler(void);
 void bsp_hardfault_report(const uint32_t *frame, uint32_t exc_return);
 static void default_handler(void);
 static void uart0_rx_handler(void);
+static void systick_handler(void);
 
 /* The vector table: initial stack pointer, the system exceptions, then the external interrupts (UART0 RX = 0). */
 __attribute__((section(".vectors"), used)) static void (*const vectors[16 + 32])(void) = {
     (void (*)(void))(&__stack_top), Reset_Handler, default_handler, HardFault_Handler, HardFault_Handler,
     HardFault_Handler, HardFault_Handler, 0, 0, 0, 0, default_handler, default_handler, 0, default_handler,
-    default_handler,
+    systick_handler,
     uart0_rx_handler, default_handler, default_handler, default_handler, default_handler, default_handler,
     default_handler, default_handler, default_handler, default_handler, default_handler, default_handler,
     default_handler, default_handler, default_handler, default_handler, default_handler, default_handler,
@@ -71,6 +79,10 @@ __attribute__((noreturn, used)) static void reset_c(void) {
     SYST_RVR = 0x00FFFFFFu;
     SYST_CVR = 0u;
     SYST_CSR = 5u; /* enabled, processor clock, no interrupt: a free-running counter */
+    TIMER0_RELOAD = 0xFFFFFFFFu;
+    TIMER0_VALUE = 0xFFFFFFFFu;
+    TIMER0_CTRL = 1u; /* enabled, no interrupt: free-running */
+    timer_last = 0xFFFFFFFFu;
     main();
     for (;;) __asm volatile("wfi");
 }
@@ -123,10 +135,46 @@ void bsp_uart_write(const char *s, uint32_t n) {
     }
 }
 
-void bsp_idle(void) {
+void bsp_idle(uint32_t seen) {
     __asm volatile("cpsid i" ::: "memory");
-    if (rx_tail == rx_head) __asm volatile("wfi"); /* a pending interrupt wakes it even while masked */
+    if (rx_tail == rx_head && systick_ticks == seen) __asm volatile("wfi"); /* a pending interrupt wakes it */
     __asm volatile("cpsie i" ::: "memory");
+}
+
+/* The first interrupt comes `first` counts after the start; from it on, one every `period` (the reload value
+ * written in the handler takes effect at the next wrap). */
+static void systick_handler(void) {
+    if (systick_period) {
+        SYST_RVR = systick_period - 1u;
+        SYST_CVR = 0u; /* reload now from the new value (the wrap just past reloaded the old one) */
+        systick_period = 0u;
+    }
+    ++systick_ticks;
+}
+
+void bsp_systick_start(uint32_t first, uint32_t period) {
+    SYST_CSR = 0u;
+    systick_ticks = 0u;
+    systick_period = period;
+    SYST_RVR = first - 1u;
+    SYST_CVR = 0u;
+    SYST_CSR = 7u; /* enabled, interrupt, processor clock */
+}
+
+void bsp_systick_stop(void) {
+    SYST_CSR = 0u;
+    SYST_RVR = 0x00FFFFFFu;
+    SYST_CVR = 0u;
+    SYST_CSR = 5u; /* back to the free-running counter */
+}
+
+uint32_t bsp_systick_ticks(void) { return systick_ticks; }
+
+uint64_t bsp_time_counts(void) {
+    uint32_t v = TIMER0_VALUE; /* counts down */
+    if (v > timer_last) timer_high += 1ull << 32;
+    timer_last = v;
+    return timer_high + (0xFFFFFFFFu - v);
 }
 
 uint32_t bsp_rx_overruns(void) { return rx_overruns; }

@@ -29,6 +29,11 @@ static cfw_frame_t rx[RX_MAX];
 static uint32_t n_rx, ticks;
 static double rx_time;
 static int have_rx_time, ready, echo;
+/* real time: armed by PIL_ID_START, running from the first frame on */
+static int rt_armed, rt_running;
+static uint32_t rt_period, rt_phase, rt_seen, rt_ticks, rt_lost;
+static uint64_t rt_origin; /* timer counts of tick 0 */
+static int64_t rt_k;
 
 static uint32_t get_u32(const uint8_t *d) {
     return (uint32_t)d[0] | (uint32_t)d[1] << 8 | (uint32_t)d[2] << 16 | (uint32_t)d[3] << 24;
@@ -77,6 +82,24 @@ static void tick(double now) {
     send_pair(PIL_ID_END, (t0 - t1) & 0x00FFFFFFu, ++ticks);
 }
 
+static double time_s(uint64_t counts) { return (double)counts / (double)BSP_TIMER_HZ; }
+
+/* A real-time tick, woken by SysTick: its number from timer 0 (SysTick interrupts that merged while QEMU was not
+ * scheduled are counted as lost), cfw_tick at the tick's nominal time, its frames out. */
+static void rt_tick(void) {
+    cfw_frame_t tx[CFW_MAX_TX];
+    uint64_t now = bsp_time_counts();
+    if (now + rt_period / 2u < rt_origin) return; /* not tick 0 yet */
+    int64_t k = (int64_t)((now - rt_origin + rt_period / 2u) / rt_period);
+    if (rt_k >= 0 && k > rt_k + 1) rt_lost += (uint32_t)(k - rt_k - 1);
+    if (k <= rt_k) return; /* a late wake-up of a tick already run */
+    rt_k = k;
+    ++rt_ticks;
+    uint32_t n_tx = cfw_tick(time_s(rt_origin + (uint64_t)k * rt_period), rx, n_rx, tx, CFW_MAX_TX);
+    n_rx = 0u;
+    for (uint32_t i = 0; i < n_tx; ++i) slcan_send(tx[i].can_id, tx[i].can_id > 0x7FFu, tx[i].data, tx[i].len);
+}
+
 static void dump(void) {
     for (uint32_t i = 0; ready && i < n_rx; ++i) cfw_receive(rx[i].can_id, rx[i].data, rx[i].len, rx[i].t);
     n_rx = 0u;
@@ -91,7 +114,7 @@ static void reserved(uint32_t id, const uint8_t *data, uint32_t len) {
         else memcpy(params.bytes + off, data, len);
         return;
     }
-    uint32_t need = (id == PIL_ID_INFO || id == PIL_ID_DUMP) ? 0u : id == PIL_ID_INIT ? 4u
+    uint32_t need = (id == PIL_ID_INFO || id == PIL_ID_DUMP || id == PIL_ID_STOP) ? 0u : id == PIL_ID_INIT ? 4u
                   : id == PIL_ID_FAULT_TEST ? 6u : id == PIL_ID_ECHO ? 1u : 8u;
     if (len != need) {
         error(PIL_ERR_BAD_LENGTH, id);
@@ -123,6 +146,19 @@ static void reserved(uint32_t id, const uint8_t *data, uint32_t len) {
     case PIL_ID_DUMP:
         dump();
         break;
+    case PIL_ID_START:
+        rt_period = get_u32(data), rt_phase = get_u32(data + 4);
+        if (!ready || rt_period == 0u || rt_period > 0x01000000u || rt_phase == 0u || rt_phase > rt_period) {
+            error(ready ? PIL_ERR_BAD_LENGTH : PIL_ERR_NOT_READY, id);
+            break;
+        }
+        rt_armed = 1, rt_running = 0, rt_ticks = rt_lost = 0u, rt_k = -1, n_rx = 0u;
+        break;
+    case PIL_ID_STOP:
+        bsp_systick_stop();
+        send_pair(PIL_ID_STOPPED, rt_ticks, rt_lost);
+        rt_armed = rt_running = 0;
+        break;
     case PIL_ID_ECHO:
         echo = data[0] != 0u;
         break;
@@ -152,6 +188,17 @@ static void on_frame(uint32_t id, int extended, const uint8_t *data, uint32_t le
         slcan_send(id, extended, data, len);
         return;
     }
+    if (rt_armed) { /* real time: the frame's time is its arrival on the target's own clock */
+        uint64_t now = bsp_time_counts();
+        if (!rt_running) {
+            rt_running = 1;
+            rt_origin = now + rt_phase;
+            rt_seen = 0u;
+            bsp_systick_start(rt_phase, rt_period);
+        }
+        rx_time = time_s(now);
+        have_rx_time = 1;
+    }
     if (!have_rx_time) {
         error(PIL_ERR_NO_RXTIME, id);
         return;
@@ -173,6 +220,10 @@ int main(void) {
     for (;;) {
         int b;
         while ((b = bsp_uart_getc()) >= 0) slcan_feed((uint8_t)b);
-        bsp_idle();
+        if (rt_running && bsp_systick_ticks() != rt_seen) {
+            rt_seen = bsp_systick_ticks();
+            rt_tick();
+        }
+        bsp_idle(rt_running ? rt_seen : bsp_systick_ticks());
     }
 }

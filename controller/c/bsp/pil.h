@@ -12,6 +12,9 @@
 #define PIL_ID_DUMP 0x1FFFFF04u   /* no data: the frames still held go through cfw_receive, then the telemetry */
 #define PIL_ID_ECHO 0x1FFFFF05u   /* u8 1 / 0: send every frame of another ID straight back instead (link test) */
 #define PIL_ID_MATH 0x1FFFFF06u   /* double x: answer PIL_ID_MATH_SIN and _COS, the core's sin and cos of (fw_real)x */
+#define PIL_ID_START 0x1FFFFF07u  /* u32 period, u32 phase (timer counts): real time, ticking on SysTick at the
+                                   * period, the first tick `phase` after the first frame of another ID */
+#define PIL_ID_STOP 0x1FFFFF08u   /* no data: stop ticking; answer PIL_ID_STOPPED */
 #define PIL_ID_FAULT_TEST 0x1FFFFF0Fu /* "FAULT!": read an unmapped address (tests the HardFault report) */
 /* target -> host */
 #define PIL_ID_INFO_REPLY 0x1FFFFF80u /* u8 ABI version, u8 sizeof(fw_real), u16 sizeof(cfw_params_t),
@@ -21,6 +24,7 @@
 #define PIL_ID_STACK 0x1FFFFF83u      /* after a dump: u32 stack bytes used at most, u32 receive ring overruns */
 #define PIL_ID_MATH_SIN 0x1FFFFF84u   /* sizeof(fw_real) bytes */
 #define PIL_ID_MATH_COS 0x1FFFFF85u
+#define PIL_ID_STOPPED 0x1FFFFF86u    /* u32 ticks run, u32 ticks lost (SysTick interrupts that merged) */
 #define PIL_ID_ERROR 0x1FFFFF8Eu      /* u32 PIL_ERR_*, u32 detail */
 #define PIL_ID_TICK_TM 0x1FFFFF90u    /* + i: the tick's telemetry (pil_tick_tm_t), 8 bytes a frame */
 #define PIL_ID_DUMP_TM 0x1FFFFFA0u    /* + i: the whole cfw_telemetry_t, 8 bytes a frame */
