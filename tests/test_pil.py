@@ -146,18 +146,20 @@ def _run(tmp_path, name, firmware, *overrides, fmu_path=None):
     return run_scenario(sc, tmp_path / name, fmu_path=fmu_path)
 
 
-def test_a_lockstep_run_on_the_target_repeats_the_host_build(fmu_path, tmp_path):
-    """2 s of the default scenario on the emulated Cortex-M4F (double precision: soft-float on the M4, the
+@pytest.mark.parametrize("duration", [0.5, pytest.param(2.0, marks=pytest.mark.slow)])
+def test_a_lockstep_run_on_the_target_repeats_the_host_build(fmu_path, tmp_path, duration):
+    """0.5 s (2 s in the slow set) of the default scenario on the emulated Cortex-M4F (double precision: soft-float on the M4, the
     hardware's SSE2 on the host, both IEEE 754 and correctly rounded; newlib's sin and cos against glibc's)
     against the host build of the same C firmware: the trace and the CAN log byte for byte. The target's
     report: sizes, stack, instructions per tick (from its SysTick, -icount shift=0)."""
-    pil = _run(tmp_path, "pil", "qemu-m4", "run.duration_s=2.0", fmu_path=fmu_path)
-    sil = _run(tmp_path, "sil", "c", "run.duration_s=2.0", fmu_path=fmu_path)
+    pil = _run(tmp_path, "pil", "qemu-m4", f"run.duration_s={duration}", "controller.sil_compare=false",
+               fmu_path=fmu_path)
+    sil = _run(tmp_path, "sil", "c", f"run.duration_s={duration}", fmu_path=fmu_path)
     for name in ("trace.csv", "can.blf"):
         assert (tmp_path / "pil" / name).read_bytes() == (tmp_path / "sil" / name).read_bytes(), name
     assert pil.metrics["firmware"] == sil.metrics["firmware"]
     tg = pil.metrics["target"]
-    assert tg["board"] == "mps2-an386" and tg["ticks"] == pil.metrics["controller_ticks"] == 2000
+    assert tg["board"] == "mps2-an386" and tg["ticks"] == pil.metrics["controller_ticks"] == round(duration * 1000)
     assert 0 < tg["stack_bytes_max"] < tg["stack_bytes"]
     # soft-float double arithmetic: thousands of instructions a tick, a fraction of a 1 ms tick at 168 MHz
     assert 1000 < tg["instructions_per_tick_mean"] <= tg["instructions_per_tick_max"] < 168_000
@@ -253,6 +255,7 @@ def _started_qemu(before: set[int], timeout: float = 30.0) -> int:
     raise AssertionError("no QEMU process started")
 
 
+@pytest.mark.slow
 def test_a_target_that_stops_answering_ends_the_run_naming_port_and_tick(tmp_path):
     """QEMU stopped (SIGSTOP) mid-run: within ANSWER_S the run ends with one error line naming the port and the
     last tick, exit 3, its files written, and the stopped QEMU is gone."""
@@ -278,14 +281,16 @@ def test_a_target_that_stops_answering_ends_the_run_naming_port_and_tick(tmp_pat
     assert not _alive(pid)
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+@pytest.mark.parametrize("sig, code", [pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow),
+                                       (signal.SIGTERM, 143),
+                                       pytest.param(signal.SIGHUP, 129, marks=pytest.mark.slow)])
 def test_no_qemu_outlives_a_signalled_run(tmp_path, sig, code):
     before = _qemu_pids()
     out = tmp_path / "run"
     proc = _cli("run", "--set", "controller.firmware=qemu-m4-float", "--set", "run.duration_s=5",
                 "--set", "record.rerun=false", "--quiet", "--out", str(out))
     pid = _started_qemu(before)
-    time.sleep(2.5)
+    time.sleep(1.5)  # the loop runs (the target answers within 0.2 s of QEMU's start)
     proc.send_signal(sig)
     proc.communicate(timeout=60)
     assert proc.returncode == code
