@@ -153,7 +153,10 @@ def _run_realtime_pil(args: argparse.Namespace, scenario: Any, out: Path) -> int
                  f"{p['ticks']} / {p['ticks_lost']} / {p['ticks_without_new_frame']}"),
                 ("late or lost", f"{_fmt(p['late_or_lost_fraction'] and 100 * p['late_or_lost_fraction'], ' %')} "
                                  f"of ticks (target <= 0.1 %)")]
-        print("\n".join([header(scenario), "  real-time PIL: the target ticks on its SysTick"]
+        tg = m["target"]
+        head = (f"run {scenario.source}: law {scenario['controller.law']}, observer {scenario['controller.observer']}, "
+                f"real-time processor-in-the-loop: the target ticks on its SysTick, slcan {tg['port']}")
+        print("\n".join([head]
                         + table(rows + timing_rows(m) + target_rows(m)) + verdict_lines(outcomes)))
     print(f"wrote {out}")
     return 130 if res.interrupted else exit_code(outcomes)
