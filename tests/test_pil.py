@@ -282,7 +282,7 @@ def test_a_target_that_stops_answering_ends_the_run_naming_port_and_tick(tmp_pat
 
 
 @pytest.mark.parametrize("sig, code", [pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow),
-                                       (signal.SIGTERM, 143),
+                                       pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow),
                                        pytest.param(signal.SIGHUP, 129, marks=pytest.mark.slow)])
 def test_no_qemu_outlives_a_signalled_run(tmp_path, sig, code):
     before = _qemu_pids()
