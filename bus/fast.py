@@ -1,30 +1,28 @@
 """The bus model's per-frame integer work in C (``bus/c/fastbus.c``): stuff-bit counts and the E2E CRC-8.
 
-A CPython extension built with the system C compiler against this interpreter's headers on first use, and cached
-like the FMU and the C firmware (``$CARTPOLE_HIL_CACHE`` or ``~/.cache/cartpole-hil``; the key hashes the source,
-the flags, the interpreter's ABI tag and the platform; a cached module whose SHA-256 does not match is rebuilt,
-never loaded). Without a compiler or the headers, or with ``CARTPOLE_HIL_PURE_PYTHON=1``, :func:`module` is None
-and the callers keep their Python versions, which give the same integers (tests/test_bus_fast.py).
+A CPython extension, ``bus._fastbus``, built when the project is installed (setup.py's build_ext calls
+:func:`build` with the project's toolchain, plant_fmu.toolchain): an editable install puts it beside this file,
+a wheel in the package. It is optional: where the install could not build it (no C compiler, no Python
+development headers, a compile error: ``pip install -v`` shows the reason), or with ``CARTPOLE_HIL_PURE_PYTHON=1``,
+:func:`module` is None and the callers keep their Python versions, which give the same integers
+(tests/test_bus_fast.py). No run compiles anything for the bus, so no run needs ``Python.h``.
 """
 from __future__ import annotations
 
-import hashlib
-import importlib.machinery
-import importlib.util
+import importlib
 import os
-import platform
-import sys
 import sysconfig
-import tempfile
 import warnings
 from pathlib import Path
 from types import ModuleType
 
 from bus.errors import ConfigError
+from plant_fmu import toolchain
+from plant_fmu.errors import ToolchainError
 
 SOURCE = Path(__file__).resolve().parent / "c" / "fastbus.c"
-MODULE = "bus._fastbus"  # its PyInit__fastbus; loaded from the cache, not from the package
-FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror", "-fno-strict-aliasing")
+MODULE = "bus._fastbus"  # its PyInit__fastbus
+FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-fno-strict-aliasing")
 _STATE: dict[str, object] = {}
 
 
@@ -40,51 +38,31 @@ def disabled() -> bool:
                       f"on/off), got {value!r}")
 
 
-def _suffix() -> str:
-    return importlib.machinery.EXTENSION_SUFFIXES[0]
+def build(out: Path) -> Path:
+    """Compile the extension into ``out`` (its file name ends in this interpreter's extension suffix) with the
+    host C compiler against this interpreter's headers; warnings are errors where ``CARTPOLE_HIL_STRICT=1``.
 
-
-def module_path() -> Path:
-    """Where the built module is cached (its name carries the hash of what it is built from)."""
-    from controller.cbuild import cache_dir
-
-    h = hashlib.sha256()
-    h.update(" ".join(FLAGS).encode())
-    h.update(f"{sys.platform} {platform.machine()} {sys.implementation.cache_tag} {_suffix()}".encode())
-    h.update(SOURCE.read_bytes())
-    return cache_dir() / f"_fastbus-{h.hexdigest()[:16]}{_suffix()}"
-
-
-def build(*, force: bool = False) -> Path:
-    """The extension, from the cache when its SHA-256 checks out; BuildError (controller.errors) when it cannot
-    be built: no compiler, no Python headers, or a compile error (its first line)."""
-    from controller.cbuild import run_compiler, compiler, file_sha256
-    from controller.errors import BuildError
-
-    lib = module_path()
-    digest = lib.with_name(lib.name + ".sha256")
-    if not force and lib.is_file() and digest.is_file() and digest.read_text().strip() == file_sha256(lib):
-        return lib
-    cc = compiler()
-    if cc is None:
-        raise BuildError("the bus extension cannot be built: no C compiler ($CC or cc) on PATH")
+    ToolchainError: no compiler, no ``Python.h``, or a compile error (its first line)."""
+    cc = toolchain.require_compiler()
     include = sysconfig.get_paths()["include"]
     if not (Path(include) / "Python.h").is_file():
-        raise BuildError(f"the bus extension cannot be built: no Python.h in {include!r} (install the Python "
-                         f"development headers)")
-    with tempfile.TemporaryDirectory(prefix="cartpole-fastbus-", dir=lib.parent) as tmp:
-        out = Path(tmp) / lib.name
-        run_compiler([*cc, *FLAGS, "-I", include, str(SOURCE), "-o", str(out)], "bus extension")
-        tmp_digest = Path(tmp) / digest.name
-        tmp_digest.write_text(file_sha256(out) + "\n")
-        os.replace(out, lib)  # atomic: a concurrent builder (another sweep worker) never sees half a module
-        os.replace(tmp_digest, digest)
-    return lib
+        raise ToolchainError(f"the bus extension cannot be built: no Python.h in {include!r} (install the Python "
+                             f"development headers)")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        cc.compile([SOURCE], tmp, flags=[*FLAGS, *toolchain.strict_flags()], includes=[include], kind="shared",
+                   what="bus extension")
+        os.replace(tmp, out)  # atomic: a process importing it never sees half a module
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
 
 
 def module() -> ModuleType | None:
-    """The loaded extension (built on first use), or None when it is disabled or cannot be built (the reason is
-    in :func:`unavailable_reason`)."""
+    """The installed extension, or None when it is disabled or was not built at install time (the reason is in
+    :func:`unavailable_reason`)."""
     if "module" in _STATE:
         return _STATE["module"]  # type: ignore[return-value]
     mod: ModuleType | None = None
@@ -93,16 +71,12 @@ def module() -> ModuleType | None:
         reason = "CARTPOLE_HIL_PURE_PYTHON is set"
     else:
         try:
-            path = build()
-            loader = importlib.machinery.ExtensionFileLoader(MODULE, str(path))
-            spec = importlib.util.spec_from_file_location(MODULE, str(path), loader=loader)
-            assert spec is not None
-            mod = importlib.util.module_from_spec(spec)
-            loader.exec_module(mod)
-        except Exception as exc:  # the Python versions do the same work, slower: said once, and in provenance
-            mod, reason = None, f"{type(exc).__name__}: {exc}"
+            mod = importlib.import_module(MODULE)  # by name: an optional module, absent where it was not built
+        except ImportError as exc:  # the Python versions do the same work, slower: said once, and in provenance
+            reason = f"not built at install time ({exc})"
             warnings.warn(f"the bus model's C extension is not available ({reason}); its Python versions run "
-                          f"instead, the same results, about a sixth slower", RuntimeWarning, stacklevel=2)
+                          f"instead, the same results, about a sixth slower (reinstall with a C compiler and "
+                          f"the Python development headers to build it)", RuntimeWarning, stacklevel=2)
     _STATE["module"], _STATE["reason"] = mod, reason
     return mod
 

@@ -1,7 +1,10 @@
 """The rig's exceptions, and the one list of exception roots the CLI turns into ``error: ...`` lines.
 
 Each package owns its exception tree (plant_fmu.errors, bus.errors, controller.errors, and this module for the
-rig), as python-can and cantools own theirs; no package imports one above it. :data:`USER_ERRORS` is the one
+rig), as python-can and cantools own theirs. The packages are layered plant_fmu, bus, controller, hil (with
+hil.paper and hil.bench on top); each imports only those below it, so there is no cycle
+(tests/test_import_graph.py checks it; docs/ARCHITECTURE.md, "Layers and exceptions"). The C toolchain's
+ToolchainError is a PlantError, since the toolchain sits in the lowest package. :data:`USER_ERRORS` is the one
 place that collects the roots.
 """
 from bus.errors import BusError

@@ -14,55 +14,26 @@ warning must not break a first run.
 """
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
-import os
-import shlex
 import shutil
-import subprocess
 import tempfile
 import zipfile
 from pathlib import Path
 
 import fmpy
 
-from plant_fmu.cache import cache_dir, sha256_file
-from plant_fmu.errors import FmuError
+from plant_fmu import toolchain
+from plant_fmu.errors import FmuError, ToolchainError
 
 MODEL_IDENTIFIER = "CartPole"
 PACKAGE_DIR = Path(__file__).resolve().parent
 SOURCE_DIR = PACKAGE_DIR / "c"
 MODEL_DESCRIPTION = PACKAGE_DIR / "modelDescription.xml"
 CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra", "-Wpedantic")
-STRICT_CFLAGS = ("-Werror",)  # added where CARTPOLE_HIL_STRICT=1: the tests and CI
+STRICT_CFLAGS = toolchain.STRICT_FLAGS  # added where CARTPOLE_HIL_STRICT=1: the tests and CI
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # the earliest time a zip can hold: no build time in the FMU
 
 
-def strict() -> bool:
-    """Whether warnings are errors (``CARTPOLE_HIL_STRICT=1``)."""
-    return os.environ.get("CARTPOLE_HIL_STRICT", "").strip() not in ("", "0")
-
-
-def _compiler() -> list[str]:
-    cc = shlex.split(os.environ.get("CC", "").strip() or "cc")
-    if not shutil.which(cc[0]):
-        raise FmuError(f"no C compiler found: {cc[0]!r} is not on PATH (install one or set $CC)")
-    return cc
-
-
-def _compiler_identity(cc: list[str]) -> str:
-    return _compiler_identity_of(tuple(cc))
-
-
-@functools.lru_cache(maxsize=8)
-def _compiler_identity_of(cc: tuple[str, ...]) -> str:
-    """Path and version line of the compiler (asked once per process: every run checks the cache)."""
-    try:
-        out = subprocess.run([*cc, "--version"], capture_output=True, text=True, timeout=30).stdout
-    except OSError as exc:
-        raise FmuError(f"no C compiler found: {cc[0]!r} cannot be run ({exc})") from exc
-    return f"{shutil.which(cc[0])} {' '.join(cc[1:])} {out.splitlines()[0] if out else ''}"
+strict = toolchain.strict  # whether warnings are errors (``CARTPOLE_HIL_STRICT=1``)
 
 
 def _fmi_include_dir() -> Path:
@@ -79,25 +50,19 @@ _FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
 def source_key(include_dir: Path | None = None) -> str:
     """The cache key: a hash of the sources, modelDescription.xml, the FMI headers, the flags and the platform."""
     include_dir = include_dir or _fmi_include_dir()
-    h = hashlib.sha256()
-    h.update(f"{fmpy.platform}\0{' '.join(CFLAGS)}\0".encode())
-    for path in [*_sources(), MODEL_DESCRIPTION, *(include_dir / n for n in _FMI_HEADERS)]:
-        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
+    return toolchain.cache_key(f"{fmpy.platform}\0{' '.join(CFLAGS)}\0",
+                               [*_sources(), MODEL_DESCRIPTION, *(include_dir / n for n in _FMI_HEADERS)])
 
 
-def _compile(cc: list[str], include_dir: Path, binary: Path) -> None:
-    sources = [str(p) for p in sorted(SOURCE_DIR.glob("*.c"))]
-    flags = [*CFLAGS, *(STRICT_CFLAGS if strict() else ())]
+def _cflags() -> list[str]:
+    return [*CFLAGS, *toolchain.strict_flags()]
+
+
+def _compile(cc: toolchain.Compiler, include_dir: Path, binary: Path) -> None:
     # no build paths in the binary: the same sources give the same bytes wherever they are built
     prefix_map = [f"-ffile-prefix-map={SOURCE_DIR}=sources", f"-ffile-prefix-map={binary.parent}=."]
-    cmd = [*cc, *flags, *prefix_map, "-I", str(SOURCE_DIR), "-I", str(include_dir), *sources, "-o", str(binary),
-           "-lm"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        lines = (proc.stderr or proc.stdout).splitlines()
-        first = next((ln for ln in lines if "error" in ln), lines[0] if lines else f"exit code {proc.returncode}")
-        raise FmuError(f"compiling the FMU failed: {first.strip()}")
+    cc.compile(sorted(SOURCE_DIR.glob("*.c")), binary, flags=[*_cflags(), *prefix_map],
+               includes=[SOURCE_DIR, include_dir], libs=["-lm"], kind="shared", what="FMU")
 
 
 def _zip_member(zf: zipfile.ZipFile, name: str, data: bytes, mode: int) -> None:
@@ -109,42 +74,38 @@ def _zip_member(zf: zipfile.ZipFile, name: str, data: bytes, mode: int) -> None:
 
 
 def _zip(binary: Path, target: Path, platform: str) -> None:
-    """Write the FMU byte-reproducibly (fixed order, times and permissions), atomically."""
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    with zipfile.ZipFile(tmp, "w") as zf:
+    """Write the FMU byte-reproducibly: fixed member order, times and permissions."""
+    with zipfile.ZipFile(target, "w") as zf:
         _zip_member(zf, "modelDescription.xml", MODEL_DESCRIPTION.read_bytes(), 0o644)
         for src in _sources():
             _zip_member(zf, f"sources/{src.name}", src.read_bytes(), 0o644)
         _zip_member(zf, f"binaries/{platform}/{binary.name}", binary.read_bytes(), 0o755)
-    os.replace(tmp, target)  # atomic: concurrent builders never see a half-written FMU
-
-
-def _record_path(fmu: Path) -> Path:
-    return fmu.with_suffix(".json")
-
-
-def _write_record(fmu: Path, cc: list[str]) -> None:
-    record = {"sha256": sha256_file(fmu), "compiler": _compiler_identity(cc),
-              "cflags": [*CFLAGS, *(STRICT_CFLAGS if strict() else ())], "platform": fmpy.platform}
-    tmp = _record_path(fmu).with_name(f".{fmu.stem}.{os.getpid()}.json.tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    os.replace(tmp, _record_path(fmu))
 
 
 def build_record(fmu: Path) -> dict:
     """The build record of a cached FMU (sha256, compiler, flags, platform); {} if there is none."""
+    return toolchain.build_record(fmu)
+
+
+def _cached_fmu(force: bool) -> Path:
+    include_dir = _fmi_include_dir()
+    cached = toolchain.cache_dir(create=True) / f"{MODEL_IDENTIFIER}-{source_key(include_dir)}.fmu"
+    if not force and toolchain.verified(cached):
+        return cached
     try:
-        return json.loads(_record_path(fmu).read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _verified(cached: Path) -> bool:
-    """Whether the cached FMU exists and matches the sha256 of its build record."""
-    if not cached.is_file():
-        return False
-    record = build_record(cached)
-    return bool(record) and record.get("sha256") == sha256_file(cached)
+        cc = toolchain.require_compiler()  # only asked for when there is something to build
+    except ToolchainError as exc:
+        if cached.is_file() and not force:
+            raise ToolchainError(f"the cached FMU {cached} does not match its build record ({exc})") from exc
+        raise
+    with tempfile.TemporaryDirectory(prefix="cartpole-build-") as tmp:
+        binary = Path(tmp) / f"{MODEL_IDENTIFIER}{fmpy.sharedLibraryExtension}"
+        _compile(cc, include_dir, binary)
+        _zip(binary, Path(tmp) / cached.name, fmpy.platform)
+        # atomic: concurrent builders never see a half-written FMU
+        toolchain.install(Path(tmp) / cached.name, cached,
+                          {"compiler": cc.identity(), "cflags": _cflags(), "platform": fmpy.platform})
+    return cached
 
 
 def build_fmu(out: str | Path | None = None, *, force: bool = False) -> Path:
@@ -168,20 +129,10 @@ def build_fmu(out: str | Path | None = None, *, force: bool = False) -> Path:
         No cached FMU and no C compiler, compilation failed (the message carries the first compiler error line),
         or the cache cannot be used.
     """
-    include_dir = _fmi_include_dir()
-    cached = cache_dir(create=True) / f"{MODEL_IDENTIFIER}-{source_key(include_dir)}.fmu"
-    if force or not _verified(cached):
-        try:
-            cc = _compiler()  # only asked for when there is something to build
-        except FmuError as exc:
-            if cached.is_file() and not force:
-                raise FmuError(f"the cached FMU {cached} does not match its build record ({exc})") from exc
-            raise
-        with tempfile.TemporaryDirectory(prefix="cartpole-build-") as tmp:
-            binary = Path(tmp) / f"{MODEL_IDENTIFIER}{fmpy.sharedLibraryExtension}"
-            _compile(cc, include_dir, binary)
-            _zip(binary, cached, fmpy.platform)
-        _write_record(cached, cc)
+    try:
+        cached = _cached_fmu(force)
+    except ToolchainError as exc:
+        raise FmuError(str(exc)) from exc
     if out is None:
         return cached
     target = Path(out)

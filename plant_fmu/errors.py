@@ -11,3 +11,8 @@ class ConfigError(PlantError, ValueError):
 
 class FmuError(PlantError):
     """Building, loading or stepping the plant FMU failed."""
+
+
+class ToolchainError(PlantError):
+    """The C toolchain (plant_fmu.toolchain) failed: no compiler, a compile error, or a build cache that cannot
+    be used. The builders above turn it into their own error (FmuError, controller.errors.BuildError)."""

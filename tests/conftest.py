@@ -10,8 +10,18 @@ import pytest
 
 CS, ME = 1, 0  # fmi2CoSimulation, fmi2ModelExchange
 
-# Warnings are errors in the tests and CI (users' builds only warn: see plant_fmu.build).
+# Whether the caller asked for strictness (CI: .ci/run sets CARTPOLE_HIL_STRICT=1), kept before the default below
+# (in the environment, so that pytest-xdist's workers see the caller's value, not the default): then a test that
+# needs an optional build (the bus extension, built at install time) fails where it would skip on a machine that
+# could not build it.
+os.environ.setdefault("_CARTPOLE_HIL_STRICT_GIVEN", os.environ.get("CARTPOLE_HIL_STRICT", ""))
+# Warnings are errors in the tests and CI (users' builds only warn: see plant_fmu.toolchain).
 os.environ.setdefault("CARTPOLE_HIL_STRICT", "1")
+
+
+def strict_requested() -> bool:
+    """Whether the tests' caller set CARTPOLE_HIL_STRICT (not the tests' own default)."""
+    return os.environ.get("_CARTPOLE_HIL_STRICT_GIVEN", "").strip() not in ("", "0")
 
 
 #: A real-time loop whose CPU the hypervisor took for more than this share of the run cannot keep time on this VM.
@@ -134,3 +144,9 @@ def raw_fmu(fmu_path: Path, tmp_path: Path) -> Iterator[RawFmu]:
     raw = RawFmu(fmu_path, tmp_path)
     yield raw
     raw.close()
+
+
+@pytest.fixture(scope="session")
+def strict() -> bool:
+    """:func:`strict_requested`: whether a test that needs an optional build must fail rather than skip."""
+    return strict_requested()

@@ -17,9 +17,15 @@ from hil.rig.scenario import load_scenario
 
 
 @pytest.fixture(scope="module")
-def ext():
+def ext(strict):
+    """The installed extension. Where the caller sets ``CARTPOLE_HIL_STRICT`` (CI) it must be there; elsewhere a
+    machine that could not build it at install time (no compiler, no Python headers) skips the tests that need
+    it."""
     mod = fast.module()
-    assert mod is not None, fast.unavailable_reason()  # the tests' machines have a compiler and the headers
+    if mod is None:
+        if strict:
+            pytest.fail(f"CARTPOLE_HIL_STRICT is set and the bus extension is not built: {fast.unavailable_reason()}")
+        pytest.skip(f"the bus extension is not built: {fast.unavailable_reason()}")
     return mod
 
 
@@ -79,16 +85,49 @@ def test_out_of_range_arguments_are_refused_with_their_values(ext, call, message
         call(ext)
 
 
-def test_without_a_compiler_the_python_versions_run(monkeypatch, tmp_path):
+def test_without_the_extension_the_python_versions_run(monkeypatch):
     monkeypatch.setattr(fast, "_STATE", {})
-    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))  # nothing cached here
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    with pytest.warns(RuntimeWarning, match="no C compiler"):  # said once: the run is slower than it need be
+    monkeypatch.setattr(fast, "MODULE", "bus._no_such_extension")  # what an install without a compiler leaves
+    with pytest.warns(RuntimeWarning, match="not built at install time"):  # said once: slower than need be
         assert fast.module() is None
-    assert "no C compiler" in fast.unavailable_reason() and "no C compiler" in fast.description()
+    assert "not built at install time" in fast.unavailable_reason()
+    assert fast.description().startswith("Python (not built at install time")
     monkeypatch.setattr(fast, "_STATE", {})
     monkeypatch.setenv("CARTPOLE_HIL_PURE_PYTHON", "1")
     assert fast.module() is None and "CARTPOLE_HIL_PURE_PYTHON" in fast.unavailable_reason()
+
+
+def test_the_install_time_build_gives_a_module_of_the_same_integers(tmp_path):
+    """What setup.py runs (bus.fast.build, through the toolchain), into a folder of its own, then loaded from
+    there: its results are those of the Python versions (and of autosar-e2e, above)."""
+    import importlib.machinery
+    import importlib.util
+    import sysconfig
+
+    from bus.codec import crc8_register
+    from plant_fmu import toolchain
+
+    if toolchain.find_compiler() is None or not os.path.isfile(os.path.join(sysconfig.get_paths()["include"],
+                                                                            "Python.h")):
+        pytest.skip("no C compiler or no Python.h here: the install could not build it either")
+    path = fast.build(tmp_path / f"_fastbus{importlib.machinery.EXTENSION_SUFFIXES[0]}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]  # no temporary file left beside it
+    spec = importlib.util.spec_from_file_location(fast.MODULE, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = random.Random(5)
+    for can_id, data in _payloads(rng, 2000):
+        assert mod.stuff_bits(can_id, data) == _stuff_bits(can_id, data)
+        assert mod.crc8(0xA5, data, 0) == crc8_register(0xA5, data, 0)
+
+
+def test_the_install_time_build_without_a_compiler_says_so(monkeypatch, tmp_path):
+    from plant_fmu.errors import ToolchainError
+
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    with pytest.raises(ToolchainError, match="no C compiler found: '.*no-such-cc' is not on PATH"):
+        fast.build(tmp_path / "out" / "_fastbus.so")
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("value, off", [("", False), ("0", False), ("false", False), ("No", False), ("1", True),
@@ -107,23 +146,6 @@ def test_a_pure_python_switch_of_another_value_is_refused_by_name(monkeypatch):
         fast.module()
 
 
-def test_a_cache_folder_others_may_write_is_refused(monkeypatch, tmp_path):
-    from controller import cbuild
-    from controller.errors import BuildError
-
-    shared = tmp_path / "cache"
-    shared.mkdir()
-    shared.chmod(0o777)
-    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(shared))
-    with pytest.raises(BuildError, match="writable by its group or by others"):
-        cbuild.build_library("double")
-    monkeypatch.setattr(fast, "_STATE", {})
-    with pytest.warns(RuntimeWarning):
-        assert fast.module() is None
-    assert "writable by its group or by others" in fast.unavailable_reason()
-    assert not list(shared.iterdir())
-
-
 @pytest.mark.parametrize("name", [None, "hard"])
 def test_a_run_with_the_extension_gives_the_bytes_of_a_run_without(ext, monkeypatch, tmp_path, fmu_path, name):
     """The default scenario and `hard` (loss, corruption, bit errors, fault confinement): the same trace.csv and
@@ -138,23 +160,3 @@ def test_a_run_with_the_extension_gives_the_bytes_of_a_run_without(ext, monkeypa
         assert with_c.metrics[key] == without.metrics[key], key
     assert with_c.metrics["provenance"]["bus_extension"].startswith("C extension")
     assert np.array_equal(with_c.trace["u_cmd"], without.trace["u_cmd"])
-
-
-@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="needs root to give a folder away")
-def test_a_cache_folder_of_another_user_is_never_loaded_from(monkeypatch, tmp_path):
-    """The shared libraries of the cache are loaded into the process: the C firmware's builder refuses a folder
-    another user owns, and the bus falls back to its Python versions, naming the folder."""
-    from controller import cbuild
-    from controller.errors import BuildError
-
-    foreign = tmp_path / "cache"
-    foreign.mkdir(mode=0o700)
-    os.chown(foreign, 1, 1)
-    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(foreign))
-    with pytest.raises(BuildError, match="belongs to another user"):
-        cbuild.build_library("double")
-    monkeypatch.setattr(fast, "_STATE", {})
-    with pytest.warns(RuntimeWarning):
-        assert fast.module() is None
-    assert "belongs to another user" in fast.unavailable_reason()
-    assert not list(foreign.iterdir())

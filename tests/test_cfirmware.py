@@ -26,6 +26,7 @@ from controller import cbuild
 from controller.cfirmware import CFirmware, FirmwareError, Library
 from controller.design import DesignConfig, cached_design
 from controller.errors import BuildError, ConfigError
+from plant_fmu import toolchain
 from controller.firmware import Firmware
 from controller.laws import LAWS, OBSERVERS, make_law
 
@@ -350,8 +351,7 @@ def test_single_precision_build_is_close_but_its_own(gains, layout):
 def test_cached_library_loads_without_a_compiler_and_a_damaged_one_is_not_loaded(tmp_path, monkeypatch):
     monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))
     lib = cbuild.build_library("double")
-    assert lib.parent == tmp_path and lib.with_name(lib.name + ".sha256").read_text().strip() == \
-        cbuild.file_sha256(lib)
+    assert lib.parent == tmp_path and toolchain.build_record(lib)["sha256"] == cbuild.file_sha256(lib)
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     assert cbuild.compiler() is None
     assert cbuild.build_library("double") == lib  # from the cache, no compiler asked
@@ -365,7 +365,7 @@ def test_cached_library_loads_without_a_compiler_and_a_damaged_one_is_not_loaded
         cbuild.build_library("double")
     monkeypatch.delenv("CC")
     rebuilt = cbuild.build_library("double")
-    assert cbuild.file_sha256(rebuilt) == rebuilt.with_name(rebuilt.name + ".sha256").read_text().strip()
+    assert cbuild.file_sha256(rebuilt) == toolchain.build_record(rebuilt)["sha256"]
 
 
 def test_compile_errors_are_one_line(tmp_path, monkeypatch):

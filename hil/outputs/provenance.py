@@ -14,7 +14,7 @@ import platform
 from pathlib import Path
 from typing import Any, Mapping
 
-from plant_fmu.cache import sha256_file
+from plant_fmu.toolchain import sha256_file
 
 # The distributions whose version can change a run's numbers or files (clarabel: cvxpy's LMI solver).
 PACKAGES = ("cartpole-hil", "python-can", "cantools", "fmpy", "cvxpy", "clarabel", "numpy", "scipy", "rerun-sdk",
