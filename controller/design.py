@@ -26,7 +26,7 @@ from scipy.linalg import solve_continuous_are
 from controller import fuzzy
 from controller.errors import ConfigError, DesignError
 from plant_fmu import reference
-from plant_fmu.toolchain import cache_dir
+from plant_fmu.cache import cache_dir
 from plant_fmu.reference import PlantParams
 
 FORMAT = 1
