@@ -1,15 +1,14 @@
 """The processor-in-the-loop image: the C firmware core with the mps2-an386 board support (controller/c/bsp/),
-cross-compiled for the Cortex-M4F into an ELF file, cached and verified like the host library (controller.cbuild).
+cross-compiled for the Cortex-M4F into an ELF file by the project's toolchain (plant_fmu.toolchain, output kind
+"elf"), cached and verified like the host library (controller.cbuild).
 
-The cache key is a hash of the sources, the flags and the precision; beside each image the cache keeps its
-SHA-256, and an image whose bytes do not match is rebuilt (or refused where there is no cross compiler), never
-run. ``image_sizes`` reads text, data, bss and the stack from the ELF's section headers (as ``arm-none-eabi-size``
+The cache key is a hash of the sources, the flags and the precision; beside each image its build record
+(``<stem>.json``) keeps its SHA-256, and an image whose bytes do not match is rebuilt (or refused where there is
+no cross compiler), never run. ``image_sizes`` reads text, data, bss and the stack from the ELF's section headers (as ``arm-none-eabi-size``
 counts them, the stack section apart).
 """
 from __future__ import annotations
 
-import hashlib
-import os
 import shutil
 import struct
 import tempfile
@@ -18,6 +17,8 @@ from pathlib import Path
 
 from controller import cbuild
 from controller.errors import BuildError
+from plant_fmu import toolchain
+from plant_fmu.errors import ToolchainError
 
 BSP_DIR = cbuild.SOURCE_DIR / "bsp"
 BSP_SOURCES = ("bsp.c", "slcan.c", "pil.c")
@@ -47,11 +48,8 @@ def _sources() -> list[Path]:
 
 
 def image_hash(precision: str) -> str:
-    h = hashlib.sha256()
-    h.update(" ".join((*IMAGE_FLAGS, *LINK_FLAGS, *LIBS, *cbuild.precision_flags(precision))).encode())
-    for path in _sources():
-        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
+    flags = " ".join((*IMAGE_FLAGS, *LINK_FLAGS, *LIBS, *cbuild.precision_flags(precision)))
+    return toolchain.cache_key(flags, _sources())
 
 
 def missing_toolchain() -> str | None:
@@ -61,13 +59,14 @@ def missing_toolchain() -> str | None:
     return None
 
 
+def _image_path(precision: str) -> Path:
+    return cbuild.cache_dir() / f"pil-m4-{precision}-{image_hash(precision)}.elf"
+
+
 def cached_image(precision: str) -> Path | None:
     """The cached image of a precision when its SHA-256 checks out, else None."""
-    elf = cbuild.cache_dir() / f"pil-m4-{precision}-{image_hash(precision)}.elf"
-    digest = elf.with_name(elf.name + ".sha256")
-    if elf.is_file() and digest.is_file() and digest.read_text().strip() == cbuild.file_sha256(elf):
-        return elf
-    return None
+    elf = _image_path(precision)
+    return elf if toolchain.verified(elf) else None
 
 
 def build_image(precision: str = "double", *, force: bool = False) -> Path:
@@ -83,26 +82,23 @@ def build_image(precision: str = "double", *, force: bool = False) -> Path:
         elf = cached_image(precision)
         if elf is not None:
             return elf
-    elf = cbuild.cache_dir() / f"pil-m4-{precision}-{image_hash(precision)}.elf"
+    elf = _image_path(precision)
     why = missing_toolchain()
     if why is not None:
         raise BuildError(f"the Cortex-M4 image is not built yet (cache {str(elf.parent)!r}) and {why}")
-    digest = elf.with_name(elf.name + ".sha256")
-    with tempfile.TemporaryDirectory(prefix="cartpole-pil-", dir=elf.parent) as tmp:
-        out = Path(tmp) / elf.name
-        sources = [str(cbuild.SOURCE_DIR / n) for n in cbuild.CORE_SOURCES] + [str(BSP_DIR / n) for n in BSP_SOURCES]
-        cmd = [cbuild.ARM_CC, *IMAGE_FLAGS, *cbuild.precision_flags(precision), "-I", str(cbuild.SOURCE_DIR),
-               "-T", str(BSP_DIR / LINKER_SCRIPT), *LINK_FLAGS, *sources, "-o", str(out), *LIBS]
-        try:
-            cbuild.run_compiler(cmd, "Cortex-M4 image")
-        except BuildError as exc:
-            if "math.h" in str(exc) or "string.h" in str(exc) or "cannot find -l" in str(exc):
-                raise BuildError(f"{exc} (Debian package {LIBC_PACKAGE})") from exc
-            raise
-        tmp_digest = Path(tmp) / digest.name
-        tmp_digest.write_text(cbuild.file_sha256(out) + "\n")
-        os.replace(out, elf)  # atomic: a concurrent builder never sees half an image
-        os.replace(tmp_digest, digest)
+    flags = [*IMAGE_FLAGS, *cbuild.precision_flags(precision), "-T", str(BSP_DIR / LINKER_SCRIPT), *LINK_FLAGS]
+    sources = [cbuild.SOURCE_DIR / n for n in cbuild.CORE_SOURCES] + [BSP_DIR / n for n in BSP_SOURCES]
+    try:
+        cc = toolchain.require_compiler(cbuild.ARM_CC, hint=f"Debian package {CROSS_PACKAGE}")
+        with tempfile.TemporaryDirectory(prefix="cartpole-pil-", dir=elf.parent) as tmp:
+            out = cc.compile(sources, Path(tmp) / elf.name, flags=flags, includes=[cbuild.SOURCE_DIR], libs=LIBS,
+                             kind="elf", what="Cortex-M4 image")
+            # atomic: a concurrent builder never sees half an image
+            toolchain.install(out, elf, {"compiler": cc.identity(), "flags": [*flags, *LIBS], "platform": CPU})
+    except ToolchainError as exc:
+        if "math.h" in str(exc) or "string.h" in str(exc) or "cannot find -l" in str(exc):
+            raise BuildError(f"{exc} (Debian package {LIBC_PACKAGE})") from exc
+        raise BuildError(str(exc)) from exc
     return elf
 
 
