@@ -74,7 +74,8 @@ class QemuFirmware:
 
     Parameters are those of ``CFirmware`` (``precision``: "double" or "float"), plus ``elf`` (a prebuilt image,
     default the cached build) and ``realtime`` (QEMU without -icount, for ``start_realtime``: the firmware then
-    ticks on its own SysTick). The target starts in the constructor and ends in ``close``.
+    ticks on its own SysTick; ``rt_priority``: QEMU under SCHED_FIFO at that priority where permitted). The
+    target starts in the constructor and ends in ``close``.
     """
 
     def __init__(self, gains: dict[str, Any], *, law: str = "integrated", observer: str = "hoicd",
@@ -83,7 +84,7 @@ class QemuFirmware:
                  status_period_s: float = 0.1, observer_init: str = "zero", cart_velocity: str = "auto",
                  trip_phi_rad: float = TRIP_PHI_RAD, trip_x_m: float = TRIP_X_M, arm_phi_rad: float = ARM_PHI_RAD,
                  arm_x_m: float = ARM_X_M, precision: str = "double", elf: Path | None = None,
-                 realtime: bool = False) -> None:
+                 realtime: bool = False, rt_priority: int = 0) -> None:
         why = missing_qemu()  # before any build: the cheapest refusal first
         if why is not None:
             raise BuildError(f"controller.firmware qemu-m4 needs QEMU: {why}")
@@ -125,8 +126,9 @@ class QemuFirmware:
         self.realtime = realtime
         self.rt_ticks: int | None = None
         self.rt_lost: int | None = None
+        self.rt_drain_s: float | None = None
         for attempt in range(3):  # another process may take the free port before QEMU binds it: another port
-            self.target = QemuTarget(self.elf, icount=not realtime)
+            self.target = QemuTarget(self.elf, icount=not realtime, rt_priority=rt_priority if realtime else 0)
             self.url = f"bufsocket://127.0.0.1:{self.target.port}"
             try:
                 self._connect(BOOT_S)
@@ -156,7 +158,9 @@ class QemuFirmware:
     def _send(self, can_id: int, data: bytes = b"", extended: bool = True) -> None:
         self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended))
 
-    def _expect(self, can_id: int, what: str) -> can.Message:
+    def _expect(self, can_id: int, what: str, *, while_busy: bool = False) -> can.Message:
+        """The next frame of ``can_id``; lost after ANSWER_S without it (``while_busy``: without any frame, as when
+        a backlog of the firmware's own frames drains first)."""
         deadline = time.monotonic() + ANSWER_S
         while True:
             msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
@@ -164,6 +168,8 @@ class QemuFirmware:
                 raise self._lost(what)
             if msg.is_extended_id and msg.arbitration_id == can_id:
                 return msg
+            if while_busy:
+                deadline = time.monotonic() + ANSWER_S
             self._special(msg)
 
     def _special(self, msg: can.Message) -> None:
@@ -340,7 +346,7 @@ class QemuFirmware:
                 "instructions_per_tick_mean": sum(ipt) / len(ipt) if ipt else None,
                 "instructions_resolution": INSTRUCTIONS_PER_SYSTICK,
                 "ticks": self.ticks, "rx_overruns": self.rx_overruns, "hardfault": self.hardfault,
-                "lost": self.lost, "port": self.url,
+                "lost": self.lost, "port": self.url, "qemu_rt_priority": self.target.rt_priority,
                 # wall clock: the link's speed, not the firmware's (they vary from run to run)
                 "round_trip_p50_s": pct(0.5), "round_trip_p99_s": pct(0.99), "round_trip_max_s": rt[-1] if rt else None}
 
@@ -353,8 +359,11 @@ class QemuFirmware:
 
     def stop_realtime(self) -> tuple[int, int]:
         """Stop ticking: (ticks run, ticks lost: SysTick interrupts that merged while QEMU was descheduled)."""
+        t0 = time.perf_counter()
         self._send(ID_STOP)
-        self.rt_ticks, self.rt_lost = struct.unpack("<II", self._expect(ID_STOPPED, "answer to STOP").data)
+        self.rt_ticks, self.rt_lost = struct.unpack(  # behind the frames still queued in the UART
+            "<II", self._expect(ID_STOPPED, "answer to STOP", while_busy=True).data)
+        self.rt_drain_s = time.perf_counter() - t0  # a backlog of frames on the link delays the answer
         self.ticks = self.rt_ticks
         return self.rt_ticks, self.rt_lost
 

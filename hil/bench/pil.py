@@ -80,10 +80,15 @@ def _realtime(period: float, duration: float) -> None:
     values["sensor"]["period_s"] = values["controller"]["period_s"] = period
     with open("/proc/loadavg") as f:
         load = " ".join(f.read().split()[:3])
-    m = run_realtime(Scenario(values, "bench"), None).metrics
+    try:
+        m = run_realtime(Scenario(values, "bench"), None).metrics
+    except ConnectionError as exc:  # the link gave up (a target that stopped answering)
+        print(f"real-time PIL, {period * 1e3:g} ms, {duration:g} s: {exc.strerror}; load {load}")
+        return
     p = m["pil_realtime"]
     steal = (m.get("realtime_setup") or {}).get("cpu_steal_s")
     print(f"real-time PIL, {period * 1e3:g} ms, {duration:g} s: {p['ticks']} target ticks, {p['ticks_lost']} lost, "
           f"{p['ticks_without_new_frame']} without a new frame: {100 * p['late_or_lost_fraction']:.3f} % late or lost "
           f"(<= 0.1 % holds); EncoderAngle sent {m['frames_sent']}, ForceCommand received {m['frames_received']}; "
+          f"STOP answered after {p['stop_answer_s'] * 1e3:.1f} ms (a backlog on the link delays it); "
           f"stabilized {m['stabilized']}; load {load}, steal {steal if steal is None else f'{steal:.3f} s'}")

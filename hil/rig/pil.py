@@ -68,6 +68,7 @@ def run_realtime(scenario: Scenario, out_dir: Path | None, *, fmu_path: Path | N
         m["pil_realtime"] = {
             "period_s": scenario["controller.period_s"], "ticks": ticks, "ticks_lost": lost,
             "ticks_without_new_frame": stale, "force_commands_received": m["frames_received"],
+            "stop_answer_s": fw.rt_drain_s,  # over a round trip: frames still queued on the link at the end
             "late_or_lost_fraction": ((lost + (stale or 0)) / (ticks + lost)) if ticks + lost else None}
     finally:
         fw.close()
