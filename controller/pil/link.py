@@ -74,8 +74,7 @@ class QemuFirmware:
 
     Parameters are those of ``CFirmware`` (``precision``: "double" or "float"), plus ``elf`` (a prebuilt image,
     default the cached build) and ``realtime`` (QEMU without -icount, for ``start_realtime``: the firmware then
-    ticks on its own SysTick; ``rt_priority``: QEMU under SCHED_FIFO at that priority where permitted). The
-    target starts in the constructor and ends in ``close``.
+    ticks on its own SysTick). The target starts in the constructor and ends in ``close``.
     """
 
     def __init__(self, gains: dict[str, Any], *, law: str = "integrated", observer: str = "hoicd",
@@ -84,7 +83,7 @@ class QemuFirmware:
                  status_period_s: float = 0.1, observer_init: str = "zero", cart_velocity: str = "auto",
                  trip_phi_rad: float = TRIP_PHI_RAD, trip_x_m: float = TRIP_X_M, arm_phi_rad: float = ARM_PHI_RAD,
                  arm_x_m: float = ARM_X_M, precision: str = "double", elf: Path | None = None,
-                 realtime: bool = False, rt_priority: int = 0) -> None:
+                 realtime: bool = False) -> None:
         why = missing_qemu()  # before any build: the cheapest refusal first
         if why is not None:
             raise BuildError(f"controller.firmware qemu-m4 needs QEMU: {why}")
@@ -128,7 +127,7 @@ class QemuFirmware:
         self.rt_lost: int | None = None
         self.rt_drain_s: float | None = None
         for attempt in range(3):  # another process may take the free port before QEMU binds it: another port
-            self.target = QemuTarget(self.elf, icount=not realtime, rt_priority=rt_priority if realtime else 0)
+            self.target = QemuTarget(self.elf, icount=not realtime)
             self.url = f"bufsocket://127.0.0.1:{self.target.port}"
             try:
                 self._connect(BOOT_S)
@@ -346,7 +345,7 @@ class QemuFirmware:
                 "instructions_per_tick_mean": sum(ipt) / len(ipt) if ipt else None,
                 "instructions_resolution": INSTRUCTIONS_PER_SYSTICK,
                 "ticks": self.ticks, "rx_overruns": self.rx_overruns, "hardfault": self.hardfault,
-                "lost": self.lost, "port": self.url, "qemu_rt_priority": self.target.rt_priority,
+                "lost": self.lost, "port": self.url,
                 # wall clock: the link's speed, not the firmware's (they vary from run to run)
                 "round_trip_p50_s": pct(0.5), "round_trip_p99_s": pct(0.99), "round_trip_max_s": rt[-1] if rt else None}
 

@@ -4,8 +4,8 @@
 kernel picks, so two runs at once never share one) and, in lockstep, ``-icount shift=0,sleep=off`` (one instruction per
 virtual nanosecond: the target's timers count instructions, not host time). The process dies with the rig on
 every exit path: ``close`` (terminate, then kill), a context manager, and the kernel's parent-death signal
-(prctl PR_SET_PDEATHSIG) for a rig that is killed outright. In real time it may run under SCHED_FIFO
-(``rt_priority``), as the rig's loop does. It runs in its own session, so a Ctrl-C at the
+(prctl PR_SET_PDEATHSIG) for a rig that is killed outright. It keeps normal scheduling in real time too:
+under SCHED_FIFO its threads stalled the UART (an answer to INIT took over 2 s). It runs in its own session, so a Ctrl-C at the
 terminal reaches the rig, which then ends the run and the target in order.
 """
 from __future__ import annotations
@@ -18,7 +18,6 @@ import socket
 import subprocess
 import tempfile
 from pathlib import Path
-from typing import Any
 
 from controller.errors import BuildError
 
@@ -42,24 +41,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _child_setup(rt_priority: int) -> Any:
-    def setup() -> None:  # runs in the child between fork and exec
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        if os.getppid() == 1:  # the parent died before prctl took effect
-            os._exit(1)
-        if rt_priority > 0:  # real time: QEMU's threads (they inherit it) beside the rig's loop
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
-            except OSError:
-                pass  # refused (no privilege): QEMU runs at normal priority (QemuTarget.rt_priority says so)
-    return setup
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os._exit(1)
 
 
 class QemuTarget:
     """One QEMU process running ``elf`` on mps2-an386; ``port`` is its UART's TCP port on 127.0.0.1."""
 
-    def __init__(self, elf: Path, *, icount: bool = True, rt_priority: int = 0) -> None:
+    def __init__(self, elf: Path, *, icount: bool = True) -> None:
         why = missing_qemu()
         if why is not None:
             raise BuildError(f"no target for processor-in-the-loop: {why}")
@@ -73,11 +65,7 @@ class QemuTarget:
             cmd += ["-icount", "shift=0,sleep=off"]  # sleep=on stalls the UART for seconds when idle
         self.command = cmd
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True, preexec_fn=_child_setup(rt_priority), close_fds=True)
-        try:  # what the child got: SCHED_FIFO's priority, or 0
-            self.rt_priority = os.sched_getparam(self.proc.pid).sched_priority
-        except OSError:
-            self.rt_priority = 0
+                                     start_new_session=True, preexec_fn=_die_with_parent, close_fds=True)
 
     @property
     def pid(self) -> int:

@@ -146,7 +146,6 @@ def make_firmware(sc: Scenario, clock: Callable[[], float], gains: dict[str, Any
     if firmware in PIL_FIRMWARES:  # processor-in-the-loop: the C firmware on an emulated Cortex-M4F (docs/pil.md)
         from controller.pil.link import QemuFirmware
 
-        realtime = sc["run.mode"] == "realtime"  # QEMU one step under the loop's SCHED_FIFO priority
-        return QemuFirmware(gains, precision=PIL_FIRMWARES[firmware], realtime=realtime,
-                            rt_priority=max(0, sc["run.rt_priority"] - 1) if realtime else 0, **kwargs)
+        return QemuFirmware(gains, precision=PIL_FIRMWARES[firmware], realtime=sc["run.mode"] == "realtime",
+                            **kwargs)
     return CFirmware(gains, precision="float" if firmware == "c-float" else "double", **kwargs)
