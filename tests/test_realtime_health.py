@@ -162,7 +162,8 @@ def test_clusters_of_synthetic_stalls() -> None:
     ({"steal_s": 1.6, "cgroup_throttled_s": None, "rt_throttled_s": 0.0}, "host steal"),
     ({"steal_s": 0.01, "cgroup_throttled_s": 1.9, "rt_throttled_s": 0.0}, "cgroup CPU quota"),
     ({"steal_s": 0.02, "cgroup_throttled_s": 0.0, "rt_throttled_s": 0.95}, "real-time throttling"),
-    ({"steal_s": 0.0, "cgroup_throttled_s": None, "rt_throttled_s": None, "busy_fraction": 0.97}, "the loop's own work"),
+    ({"steal_s": 0.0, "cgroup_throttled_s": None, "rt_throttled_s": None, "busy_fraction": 0.97},
+     "the loop's own work"),
     ({"steal_s": 0.0, "cgroup_throttled_s": None, "rt_throttled_s": None}, "not shown by the counters"),
     ({"steal_s": None, "cgroup_throttled_s": None, "rt_throttled_s": None}, "not shown by the counters"),
 ])

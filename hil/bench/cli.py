@@ -13,7 +13,8 @@ BENCHMARKS = {
     "controller": "microseconds per firmware tick for each law and observer, and the design's wall time",
     "bus": "codec per frame pair, channel overhead per frame, python-can virtual bus send/receive",
     "rig": "the default scenario in lockstep against simulate_fmu, start-up time, real-time lateness",
-    "realtime": "real time at 1 kHz with full recording and with recording off: late ticks, lateness, load",
+    "realtime": "real time at 1 kHz in A/B rounds of settings (--vs), optionally beside a CPU hog (--hog): late "
+                "ticks, lateness, busy fraction, steal, throttling, load",
     "pil": "a 10 s lockstep processor-in-the-loop run (QEMU) against its host twin: wall time, round trip, instructions",
     "sweep": "a sweep run against simulate_fmu, runs/s on 1 and 2 Dask workers, the sweep machinery's overhead",
 }
