@@ -56,12 +56,22 @@ def write_trace(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
     """trace.csv: the fixed columns, each double as the shortest text that reads back to it exactly (Arrow's CSV
     writer, in C++; ``nan``, ``inf``, ``-0`` as such), so equal runs give equal bytes; a sixth of the time of
     formatting the same rows in Python."""
+    with open(path, "wb") as f:
+        f.write(TRACE_HEADER)
+        write_trace_rows(f, arrays)
+
+
+TRACE_HEADER = (",".join(TRACE_COLUMNS) + "\n").encode()
+
+
+def write_trace_rows(f: Any, arrays: Mapping[str, np.ndarray]) -> None:
+    """Append rows of trace.csv to the open binary file ``f`` (no header), in :func:`write_trace`'s number format:
+    a trace written in chunks (a real-time run's, streamed) has the bytes of one written at once."""
     import pyarrow as pa
     import pyarrow.csv as pa_csv
 
     table = pa.table({name: np.asarray(arrays[name], dtype=float) for name in TRACE_COLUMNS})
-    with open(path, "wb") as f:
-        f.write((",".join(TRACE_COLUMNS) + "\n").encode())
+    if table.num_rows:
         pa_csv.write_csv(table, f, pa_csv.WriteOptions(include_header=False))
 
 
@@ -318,17 +328,28 @@ def _close(rec: Any) -> None:
 
 def _write_animation(rec: Any, t: np.ndarray, x: np.ndarray, phi: np.ndarray, pole_length: float) -> None:
     """A 2D cart and pole at 50 frames per second of simulated time (y up; the view flips nothing)."""
-    import rerun as rr
-
     step = max(1, int(round(0.02 / max(float(np.median(np.diff(t))) if t.size > 1 else 0.02, 1e-9))))
     idx = np.arange(0, t.size, step)
-    ta, xa, pa = t[idx], x[idx], phi[idx]
-    cart_h = 0.1 * pole_length
+    _animation_statics(rec, pole_length)
+    _animation_columns(rec, t[idx], x[idx], phi[idx], pole_length)
+
+
+def _animation_statics(rec: Any, pole_length: float) -> None:
+    import rerun as rr
+
     rec.log("/animation/track", rr.LineStrips2D([[[-3.0 * pole_length, 0.0], [3.0 * pole_length, 0.0]]],
                                                 colors=[(120, 120, 120)]), static=True)
+    rec.log("/animation/cart", rr.Boxes2D.from_fields(colors=[(31, 119, 180)]), static=True)
+    rec.log("/animation/pole", rr.LineStrips2D.from_fields(colors=[(214, 39, 40)], radii=[0.02]), static=True)
+
+
+def _animation_columns(rec: Any, ta: np.ndarray, xa: np.ndarray, pa: np.ndarray, pole_length: float) -> None:
+    """The cart and pole at the frames ``ta`` (cart positions ``xa``, angles ``pa``)."""
+    import rerun as rr
+
+    cart_h = 0.1 * pole_length
     # y is drawn downward in rerun's 2D view: negate heights so that the pole points up.
     centers = np.stack([xa, -np.full_like(xa, cart_h / 2)], axis=1)
-    rec.log("/animation/cart", rr.Boxes2D.from_fields(colors=[(31, 119, 180)]), static=True)
     rec.send_columns("/animation/cart", indexes=[_time_column(ta)],
                      columns=rr.Boxes2D.columns(centers=centers,
                                                 half_sizes=np.tile([[0.15 * pole_length, cart_h / 2]],
@@ -336,6 +357,110 @@ def _write_animation(rec: Any, t: np.ndarray, x: np.ndarray, phi: np.ndarray, po
     tip = np.stack([xa + pole_length * np.sin(pa), -cart_h - pole_length * np.cos(pa)], axis=1)
     base = np.stack([xa, -np.full_like(xa, cart_h)], axis=1)
     strips = np.stack([base, tip], axis=1)  # (n, 2 points, 2)
-    rec.log("/animation/pole", rr.LineStrips2D.from_fields(colors=[(214, 39, 40)], radii=[0.02]), static=True)
     rec.send_columns("/animation/pole", indexes=[_time_column(ta)],
                      columns=rr.LineStrips2D.columns(strips=strips))
+
+
+class _Derived:
+    """The derived series of :data:`DERIVED` computed chunk by chunk, equal to computing them over the whole run:
+    the frame rates look back over the last rows of the chunks before, the entry counts carry on."""
+
+    def __init__(self) -> None:
+        self._tail: dict[str, np.ndarray] = {k: np.empty(0) for k in ("t", "sent", "delivered")}
+        self._prev_state = math.nan
+        self._entries = {"safe_entries": 0.0, "trips": 0.0}
+
+    def values(self, a: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        n = a["t"].size
+        ctx = {k: np.concatenate((self._tail[k], a[k])) for k in self._tail}
+        out = {"phi_dot_error": a["phi_dot_hat"] - a["phi_dot"],
+               "sent_rate": _rate(ctx["t"], ctx["sent"])[-n:],
+               "delivered_rate": _rate(ctx["t"], ctx["delivered"])[-n:]}
+        keep = ctx["t"] >= ctx["t"][-1] - 2 * RATE_WINDOW_S  # more than a window back: the rows before it
+        keep[-min(3, keep.size):] = True
+        self._tail = {k: v[keep] for k, v in ctx.items()}
+        state = a["state"]
+        prev = np.concatenate(([self._prev_state], state[:-1]))
+        for name, value in (("safe_entries", STATE_NAMES.index("safe")), ("trips", STATE_NAMES.index("fault"))):
+            out[name] = self._entries[name] + np.cumsum((state == value) & (prev != value)).astype(float)
+            self._entries[name] = float(out[name][-1])
+        self._prev_state = float(state[-1])
+        return out
+
+
+class StreamedRecording:
+    """recording.rrd written while the run goes (a real-time run's writer process, hil.realtime.writer): each
+    chunk of ticks and of delivered frames sent in columns as it comes, as :func:`write_rerun` sends the whole
+    run; at :meth:`finish` the CAN nodes' series and the dashboard with each view's y range, from the extremes of
+    the values sent. The file is a valid recording at every chunk (rerun's file sink appends)."""
+
+    def __init__(self, path: Path, *, application_id: str = "cartpole-hil", pole_length: float = 1.0,
+                 recording_name: str = "run", period_s: float = 1e-3) -> None:
+        import rerun as rr
+
+        self.path = Path(path)
+        self._rec = rec = rr.RecordingStream(application_id, recording_id=recording_name)
+        rec.save(str(path), default_blueprint=blueprint())
+        for s in SERIES:
+            rec.log(s.entity, rr.SeriesLines(names=s.legend, colors=[s.color]), static=True)
+        rec.log(LATENCY.entity, rr.SeriesPoints(names=LATENCY.legend, colors=[LATENCY.color], marker_sizes=1.0),
+                static=True)
+        self._pole = pole_length
+        self._step = max(1, int(round(0.02 / max(period_s, 1e-9))))  # as _write_animation: 50 frames per second
+        self._rows = 0
+        self._derived = _Derived()
+        self._extremes: dict[str, list[float]] = {}
+        self._animation_started = False
+
+    def _extend(self, entity: str, v: np.ndarray) -> None:
+        finite = v[np.isfinite(v)]
+        if finite.size:
+            lo, hi = float(finite.min()), float(finite.max())
+            e = self._extremes.setdefault(entity, [lo, hi])
+            e[0], e[1] = min(e[0], lo), max(e[1], hi)
+
+    def rows(self, table: np.ndarray) -> None:
+        """A chunk of ticks: rows of ROW_COLUMNS, in order."""
+        import rerun as rr
+
+        if not len(table):
+            return
+        a = {name: np.ascontiguousarray(table[:, i]) for i, name in enumerate(ROW_COLUMNS)}
+        derived = self._derived.values(a)
+        times = [_time_column(a["t"])]
+        for s in SERIES:
+            v = derived[s.column] if s.column in derived else a[s.column]
+            self._rec.send_columns(s.entity, indexes=times, columns=rr.Scalars.columns(scalars=v))
+            self._extend(s.entity, v)
+        first = (-self._rows) % self._step
+        idx = np.arange(first, len(table), self._step)
+        if idx.size:
+            if not self._animation_started:
+                _animation_statics(self._rec, self._pole)
+                self._animation_started = True
+            _animation_columns(self._rec, a["t"][idx], a["x"][idx], a["phi"][idx], self._pole)
+        self._rows += len(table)
+
+    def frames(self, t: np.ndarray, latency: np.ndarray) -> None:
+        """A chunk of delivered frames: their delivery times and latencies, s."""
+        import rerun as rr
+
+        if not t.size:
+            return
+        us = np.asarray(latency, dtype=float) * 1e6
+        self._rec.send_columns(LATENCY.entity, indexes=[_time_column(t)], columns=rr.Scalars.columns(scalars=us))
+        self._extend(LATENCY.entity, us)
+
+    def finish(self, can_error_history: Mapping[str, Mapping[str, list]] | None, t: np.ndarray) -> None:
+        """The CAN nodes' series at the ticks ``t`` of the whole run, the dashboard with its y ranges; closes the
+        file (with its footer)."""
+        import rerun as rr
+
+        for s, v in can_node_series(can_error_history, t) if t.size else []:
+            self._rec.log(s.entity, rr.SeriesLines(names=s.legend, colors=[s.color]), static=True)
+            self._rec.send_columns(s.entity, indexes=[_time_column(t)], columns=rr.Scalars.columns(scalars=v))
+            self._extend(s.entity, v)
+        values = {e: np.asarray(lo_hi, dtype=float) for e, lo_hi in self._extremes.items()}  # _y_range: extremes
+        if values:
+            self._rec.send_blueprint(blueprint(values), make_active=True, make_default=True)
+        _close(self._rec)

@@ -1,4 +1,4 @@
-"""Writing the CAN log of a real-time run in a separate process, fed through a pipe that never blocks the loop.
+"""Writing the files of a real-time run in a separate process, fed through a pipe that never blocks the loop.
 
 The loop hands each CAN frame to :meth:`LogWriterProcess.on_message_received`: the frame is packed into a
 25-byte record and written to a non-blocking pipe (one ``os.write``, a few microseconds, never waiting). A child
@@ -6,6 +6,13 @@ process (``python -m hil.realtime.writer``) reads the pipe every ``period_s`` an
 :class:`bus.canlog.CanLogWriter` (python-can's BLF/ASC/MF4 writers, whose encoding and zlib compression take
 milliseconds). When the pipe is full the frame is counted in ``overflows``, not written: the loop never waits
 for the disk.
+
+The same process streams the run's other outputs, so that nothing of a run is held in memory and a killed run
+leaves its files: the loop's series (each tick's row of ``recorder.ROW_COLUMNS``, the delivered frames' times and
+latencies, the lateness, ...; :meth:`LogWriterProcess.stream`) are packed into a buffer that goes into the pipe
+at the first tick after it holds 2 KiB (a few ticks). The child appends each series to a spool file (raw
+doubles, read back by the run at its end for the metrics), writes trace.csv (:func:`recorder.write_trace_rows`:
+the bytes of a trace written at once) and recording.rrd (:class:`recorder.StreamedRecording`) every half second.
 
 Why a process and not a thread: a writer thread shares the interpreter lock with the loop, and every time the
 loop has to take the lock back it sleeps on it, waking as late as the machine wakes a sleeping thread (on a VM,
@@ -26,7 +33,9 @@ What is kept when things go wrong:
 Record layout (little-endian): kind ``B``; kind 0, a classical frame: timestamp ``d``, arbitration ID ``I``,
 flags ``B`` (extended, remote, error, rx, fd, brs, esi), DLC ``B``, data length ``B``, channel ``b`` (-1 for
 none), data ``8s``; kind 1, any other message (the channel model's error frames and bus-state changes), pickled:
-the offset to add to its timestamp ``d``, length ``I`` and the pickle; kind 2, the log's origin: ``d``.
+the offset to add to its timestamp ``d``, length ``I`` and the pickle; kind 2, the log's origin: ``d``; kind 3,
+values of a series: series ``B``, count ``B``, the values ``d`` each; kind 4, the end of the run's data for the
+recording (the CAN nodes' fault-confinement history, pickled): length ``I`` and the pickle.
 """
 from __future__ import annotations
 
@@ -35,15 +44,18 @@ import json
 import os
 import pickle
 import select
+import shutil
 import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 
 from bus.canlog import CanLogWriter
 from bus.errors import BusError
@@ -56,7 +68,18 @@ _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 _FRAME = struct.Struct("<BdIBBBb8s")
 _OTHER = struct.Struct("<BdI")
 _ORIGIN = struct.Struct("<Bd")
-_KIND_FRAME, _KIND_OTHER, _KIND_ORIGIN = 0, 1, 2
+_VALUES = struct.Struct("<BBB")
+_END = struct.Struct("<BI")
+_KIND_FRAME, _KIND_OTHER, _KIND_ORIGIN, _KIND_VALUES, _KIND_END = 0, 1, 2, 3, 4
+#: The streamed series (:meth:`LogWriterProcess.stream`) and their values per record: each tick's row of
+#: recorder.ROW_COLUMNS (17), the delivered frames' times and latencies, the FMU inputs' changes, the lateness of
+#: each tick and the actuation delay of each command.
+SERIES = {"rows": 17, "frame_t": 1, "frame_latency": 1, "input_t": 1, "input_u": 1, "input_d": 1,
+          "lateness": 1, "actuation": 1}
+_SERIES_ID = {name: i for i, name in enumerate(SERIES)}
+_FLUSH_BYTES = 2048  # the streams' buffer goes into the pipe at the first row after it holds this much
+_FULL_BYTES = select.PIPE_BUF - 256  # and at once when it holds this much (one write stays atomic)
+CHUNK_S = 0.5  # the child writes trace.csv and the recording every CHUNK_S
 #: A pipe write up to this size is atomic: the record goes in whole or not at all (POSIX PIPE_BUF).
 _PIPE_BUF = select.PIPE_BUF
 _Message = can.Message
@@ -72,7 +95,7 @@ class LogWriterProcess:
     Parameters
     ----------
     path
-        The log file (``.blf``, ``.asc`` or ``.mf4``), see :class:`bus.canlog.CanLogWriter`.
+        The log file (``.blf``, ``.asc`` or ``.mf4``), see :class:`bus.canlog.CanLogWriter`; None: no CAN log.
     node
         The node whose view the log is.
     cpus
@@ -81,6 +104,14 @@ class LogWriterProcess:
         How often the child reads the pipe.
     pipe_bytes
         Capacity asked for the pipe; the kernel may grant less (see ``setup``).
+    trace
+        trace.csv, written from the ``rows`` stream (None: not written).
+    recording
+        recording.rrd's :class:`hil.outputs.recorder.StreamedRecording` arguments (``path``, ``pole_length``,
+        ``recording_name``, ``period_s``), from the ``rows``, ``frame_t`` and ``frame_latency`` streams.
+    spool
+        Keep every stream in a spool file for :meth:`spooled` (a folder of its own, removed by
+        :meth:`remove_spool`, or by the child when the run's process is gone).
 
     Raises
     ------
@@ -90,13 +121,22 @@ class LogWriterProcess:
         The file name is not a CAN log.
     """
 
-    def __init__(self, path: str | Path, *, node: str = "controller", cpus: set[int] | None = None,
-                 period_s: float = 0.01, pipe_bytes: int = PIPE_BYTES, ready_timeout_s: float = 60.0) -> None:
-        self.path = Path(path)
+    def __init__(self, path: str | Path | None, *, node: str = "controller", cpus: set[int] | None = None,
+                 period_s: float = 0.01, pipe_bytes: int = PIPE_BYTES, ready_timeout_s: float = 60.0,
+                 trace: str | Path | None = None, recording: dict[str, Any] | None = None,
+                 spool: bool = False) -> None:
+        self.path = None if path is None else Path(path)
         self.node = node
         self.overflows = 0
+        self.stream_overflows = 0  # rows of the streams a full pipe refused
         self.written = 0
+        self.result: dict[str, Any] = {}
         self.setup: dict[str, Any] = {"process": True}
+        self._pending = bytearray()
+        self._pending_rows = 0
+        self.spool = tempfile.mkdtemp(prefix="cartpole-hil-spool-") if spool else None
+        config = {"can_log": None if path is None else str(path), "node": node, "period_s": float(period_s),
+                  "trace": None if trace is None else str(trace), "recording": recording, "spool": self.spool}
         self._offset = 0.0
         self._stopped = False
         self._broken = False
@@ -109,11 +149,12 @@ class LogWriterProcess:
             self.setup["pipe_bytes"] = fcntl.fcntl(self._fd, getattr(fcntl, "F_GETPIPE_SZ", 1032))
             os.set_blocking(self._fd, False)
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "hil.realtime.writer", str(self.path), node, repr(float(period_s))],
+                [sys.executable, "-m", "hil.realtime.writer", json.dumps(config)],
                 stdin=rfd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
                 env={**os.environ, "PYTHONPATH": _import_path()})
         except BaseException:
             os.close(self._fd)
+            self.remove_spool()
             raise
         finally:
             os.close(rfd)
@@ -142,7 +183,7 @@ class LogWriterProcess:
             self._kill()
             detail = self._stderr_tail() or (f"no answer within {timeout_s:g} s" if not ready else
                                              f"exit code {self._proc.returncode}")
-            raise OutputError(f"cannot create {self.path}: the CAN log writer process did not start ({detail})")
+            raise OutputError(f"cannot create {self._named()}: the run's writer process did not start ({detail})")
         answer = json.loads(line)
         if answer.get("error"):
             self._proc.wait()
@@ -172,6 +213,55 @@ class LogWriterProcess:
             size += len(record)
         if chunk:
             self._send(b"".join(chunk), len(chunk))
+
+    def stream(self, name: str) -> "Stream":
+        """A list-like for the loop (``append`` one value, ``extend`` a row): its values go to the child."""
+        return Stream(self, _SERIES_ID[name], SERIES[name], name == "rows")
+
+    def flush_streams(self) -> None:
+        """Put the streams' buffer into the pipe now (whole records; refused whole when the pipe is full)."""
+        if self._pending:
+            data, rows = bytes(self._pending), self._pending_rows
+            self._pending.clear()
+            self._pending_rows = 0
+            before = self.overflows
+            self._send(data)  # under PIPE_BUF (Stream keeps it so): atomic, whole records
+            if self.overflows != before:
+                self.overflows = before
+                self.stream_overflows += max(rows, 1)
+
+    def finish(self, can_error_history: Any = None) -> None:
+        """The run's loop is over: the streams' last values, then the CAN nodes' history for the recording,
+        written even when the pipe is full (the loop no longer runs: this may wait for the child)."""
+        self.flush_streams()
+        body = pickle.dumps(can_error_history, pickle.HIGHEST_PROTOCOL)
+        data = memoryview(_END.pack(_KIND_END, len(body)) + body)
+        if self._broken or self._stopped:
+            return
+        os.set_blocking(self._fd, True)
+        try:
+            while data:
+                data = data[os.write(self._fd, data):]
+        except BrokenPipeError:
+            self._broken = True
+        finally:
+            os.set_blocking(self._fd, False)
+
+    def spooled(self, name: str) -> np.ndarray:
+        """After :meth:`stop`: every value of stream ``name`` (rows: one row of 17 values each), from its spool."""
+        if self.spool is None:
+            raise ValueError("the writer process was started without a spool")
+        path = Path(self.spool) / f"{name}.f64"
+        values = np.fromfile(path, dtype="<f8") if path.exists() else np.empty(0)
+        return values.reshape(-1, SERIES[name]) if SERIES[name] > 1 else values
+
+    def remove_spool(self) -> None:
+        if self.spool is not None:
+            shutil.rmtree(self.spool, ignore_errors=True)
+            self.spool = None
+
+    def _named(self) -> str:
+        return str(self.path) if self.path is not None else "the run's files"
 
     def _record(self, msg: can.Message) -> bytes:
         data = msg.data
@@ -211,15 +301,17 @@ class LogWriterProcess:
         result = json.loads(lines[-1]) if lines else None
         if result is None:
             tail = err.decode(errors="replace").strip().splitlines()
-            raise OutputError(f"cannot write {self.path}: the CAN log writer process ended with exit code "
+            raise OutputError(f"cannot write {self._named()}: the run's writer process ended with exit code "
                               f"{self._proc.returncode}" + (f" ({tail[-1]})" if tail else ""))
+        self.result = result
         self.written = int(result["written"])
         if result.get("error"):
             self._raise(result["error"], "cannot write")
 
     def _raise(self, error: dict[str, Any], doing: str) -> None:
+        path = Path(error["path"]) if error.get("path") else self.path
         if error.get("errno") is not None:
-            with files.naming(self.path, doing):
+            with files.naming(path, doing):
                 raise OSError(error["errno"], error["strerror"])
         raise BusError(error["message"])
 
@@ -232,6 +324,7 @@ class LogWriterProcess:
             os.close(self._fd)
         except OSError:
             pass
+        self.remove_spool()
 
     def _stderr_tail(self) -> str:
         err = self._proc.stderr.read() if self._proc.stderr is not None else b""
@@ -245,6 +338,36 @@ class LogWriterProcess:
         self.stop()
 
 
+class Stream:
+    """One streamed series on the loop's side: ``append(v)`` (one value) or ``extend(row)`` (a row of ``width``
+    values) packs a record into the writer's buffer, a few hundred nanoseconds; a row puts a full buffer into the
+    pipe, so the buffer holds whole ticks."""
+
+    __slots__ = ("_w", "_head", "_pack", "_rows")
+
+    def __init__(self, writer: LogWriterProcess, series: int, width: int, rows: bool) -> None:
+        self._w = writer
+        self._head = _VALUES.pack(_KIND_VALUES, series, width)
+        self._pack = struct.Struct(f"<{width}d").pack
+        self._rows = rows
+
+    def append(self, value: float) -> None:
+        w = self._w
+        w._pending += self._head + self._pack(value)
+        if len(w._pending) >= _FULL_BYTES:
+            w.flush_streams()
+
+    def extend(self, row: tuple[float, ...]) -> None:
+        w = self._w
+        w._pending += self._head + self._pack(*row)
+        if self._rows:
+            w._pending_rows += 1
+            if len(w._pending) >= _FLUSH_BYTES:
+                w.flush_streams()
+        elif len(w._pending) >= _FULL_BYTES:
+            w.flush_streams()
+
+
 def _import_path() -> str:
     """PYTHONPATH for the child: the folder this package is imported from first, so the child runs this code."""
     root = str(Path(__file__).resolve().parents[2])
@@ -252,23 +375,27 @@ def _import_path() -> str:
     return root + (os.pathsep + rest if rest else "")
 
 
-def _error(exc: BaseException) -> dict[str, Any]:
+def _error(exc: BaseException, path: str | None = None) -> dict[str, Any]:
     if isinstance(exc, BusError) and isinstance(exc.__cause__, OSError):
         exc = exc.__cause__
+    named = {"path": path} if path else {}
     if isinstance(exc, OSError) and exc.errno is not None:
-        return {"errno": exc.errno, "strerror": exc.strerror or str(exc)}
-    return {"message": str(exc)}
+        return {"errno": exc.errno, "strerror": exc.strerror or str(exc), **named}
+    return {"message": str(exc), **named}
 
 
 def _say(answer: dict[str, Any]) -> None:
     os.write(1, (json.dumps(answer) + "\n").encode())
 
 
-def _decode(buf: bytearray, start: int, write: Any) -> int:
-    """Write the whole records of ``buf`` from ``start``; returns where the first incomplete one begins."""
+def _decode(buf: bytearray, start: int, write: Any, stream: Any = None) -> int:
+    """Write the whole records of ``buf`` from ``start`` (CAN log records with ``write``, stream values and the
+    end record with ``stream(series, bytes)``, series -1 for the end); returns where the first incomplete one
+    begins."""
     n = len(buf)
     pos = start
     frame_size, other_size, origin_size = _FRAME.size, _OTHER.size, _ORIGIN.size
+    values_size, end_size = _VALUES.size, _END.size
     while pos < n:
         kind = buf[pos]
         if kind == _KIND_FRAME:
@@ -296,24 +423,162 @@ def _decode(buf: bytearray, start: int, write: Any) -> int:
                 break
             write(_ORIGIN.unpack_from(buf, pos)[1], origin=True)
             pos += origin_size
+        elif kind == _KIND_VALUES:
+            if n - pos < values_size:
+                break
+            _, series, width = _VALUES.unpack_from(buf, pos)
+            if n - pos < values_size + 8 * width:
+                break
+            stream(series, bytes(buf[pos + values_size:pos + values_size + 8 * width]))
+            pos += values_size + 8 * width
+        elif kind == _KIND_END:
+            if n - pos < end_size:
+                break
+            size = _END.unpack_from(buf, pos)[1]
+            if n - pos < end_size + size:
+                break
+            stream(-1, bytes(buf[pos + end_size:pos + end_size + size]))
+            pos += end_size + size
         else:
             raise BusError(f"CAN log pipe: unknown record kind {kind} at byte {pos}")
     return pos
 
 
-def _child(path: str, node: str, period_s: float) -> int:
-    """The writer process: the log open, ``ready`` said, then the pipe (stdin) read until its end."""
+class _Outputs:
+    """The child's streamed outputs: spool files, trace.csv and recording.rrd, written every CHUNK_S."""
+
+    def __init__(self, config: dict[str, Any]) -> None:
+        from hil.outputs import recorder
+
+        self._recorder = recorder
+        self.spool = config.get("spool")
+        self._spools: dict[int, Any] = {}
+        self._rows = bytearray()
+        self._frame_t = bytearray()
+        self._frame_latency = bytearray()
+        self.history: Any = None
+        self.rows = 0
+        self.trace_path = config.get("trace")
+        self.trace = None
+        self.recording = None
+        self.rrd_path = None
+        if self.trace_path:
+            self.trace = open(self.trace_path, "r+b")  # created by the run (files.create_new)
+            self.trace.write(recorder.TRACE_HEADER)
+        rec = config.get("recording")
+        if rec:
+            self.rrd_path = rec["path"]
+            self.recording = recorder.StreamedRecording(Path(rec["path"]), pole_length=rec["pole_length"],
+                                                        recording_name=rec["recording_name"],
+                                                        period_s=rec["period_s"])
+        self._names = list(SERIES)
+
+    def value(self, series: int, data: bytes) -> None:
+        if series < 0:
+            self.history = pickle.loads(data)
+            return
+        if self.spool:
+            f = self._spools.get(series)
+            if f is None:
+                f = self._spools[series] = open(Path(self.spool) / f"{self._names[series]}.f64", "ab")
+            f.write(data)
+        if series == 0:
+            self._rows += data
+            self.rows += 1
+        elif series == 1 and self.recording is not None:
+            self._frame_t += data
+        elif series == 2 and self.recording is not None:
+            self._frame_latency += data
+
+    def chunk(self) -> None:
+        """Write what came since the last chunk."""
+        path = None
+        try:
+            if self._rows:
+                table = np.frombuffer(bytes(self._rows), dtype="<f8").reshape(-1, SERIES["rows"])
+                self._rows.clear()
+                if self.trace is not None:
+                    path = self.trace_path
+                    cols = {name: table[:, i] for i, name in enumerate(self._recorder.TRACE_COLUMNS)}
+                    self._recorder.write_trace_rows(self.trace, cols)
+                    self.trace.flush()
+                if self.recording is not None:
+                    path = self.rrd_path
+                    self.recording.rows(table)
+            if self.recording is not None and self._frame_t:
+                path = self.rrd_path
+                n = min(len(self._frame_t), len(self._frame_latency)) // 8
+                t = np.frombuffer(bytes(self._frame_t[:8 * n]), dtype="<f8")
+                lat = np.frombuffer(bytes(self._frame_latency[:8 * n]), dtype="<f8")
+                del self._frame_t[:8 * n], self._frame_latency[:8 * n]
+                self.recording.frames(t, lat)
+            for f in self._spools.values():
+                path = f.name
+                f.flush()
+        except Exception as exc:
+            raise _Failed(exc, path) from exc
+
+    def close(self) -> None:
+        """The last chunk, the recording finished (the CAN nodes' series, the dashboard), every file closed."""
+        path = None
+        try:
+            self.chunk()
+            for f in self._spools.values():
+                path = f.name
+                f.close()
+            if self.trace is not None:
+                path = self.trace_path
+                self.trace.close()
+            if self.recording is not None:
+                path = self.rrd_path
+                t = np.empty(0)
+                if self.history and self.spool:
+                    rows = np.fromfile(Path(self.spool) / "rows.f64", dtype="<f8") if self.rows else np.empty(0)
+                    t = rows.reshape(-1, SERIES["rows"])[:, 0].copy()
+                self.recording.finish(self.history, t)
+                with open(self.rrd_path, "rb") as f:  # rerun writes on its own thread and only logs its errors
+                    f.seek(max(0, os.path.getsize(self.rrd_path) - 12))
+                    if not f.read().startswith(b"RRF2FOOT"):
+                        raise OSError(5, "rerun could not finish the recording")
+        except _Failed:
+            raise
+        except Exception as exc:
+            raise _Failed(exc, path) from exc
+
+
+class _Failed(Exception):
+    """A streamed output failed (the file named)."""
+
+    def __init__(self, exc: BaseException, path: str | None) -> None:
+        super().__init__(str(exc))
+        self.exc, self.path = exc, path
+
+
+def _child(config: dict[str, Any]) -> int:
+    """The writer process: the files open, ``ready`` said, then the pipe (stdin) read until its end."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
+    path, period_s = config.get("can_log"), float(config["period_s"])
+    log = None
     try:
-        log = CanLogWriter(path, node=node)
+        if path:
+            log = CanLogWriter(path, node=config["node"])
     except (OSError, BusError) as exc:
-        _say({"error": _error(exc)})
+        _say({"error": _error(exc, path)})
+        return 1
+    try:
+        outputs = _Outputs(config)
+    except Exception as exc:
+        if log is not None:
+            log.stop()
+        _say({"error": _error(exc, config.get("trace") or (config.get("recording") or {}).get("path"))})
         return 1
     _say({"ready": True})
     error: dict[str, Any] | None = None
 
     def write(msg: Any, origin: bool = False) -> None:
+        if log is None:
+            return
         if origin:
             log.set_origin(msg)
         else:
@@ -321,28 +586,46 @@ def _child(path: str, node: str, period_s: float) -> int:
 
     os.set_blocking(0, False)
     buf = bytearray()
+    next_chunk = time.monotonic() + CHUNK_S
     while True:
         try:
             chunk = os.read(0, PIPE_BYTES)
         except BlockingIOError:
-            time.sleep(period_s)
-            continue
+            chunk = None
         if error is None and chunk:
             buf += chunk
             try:
-                del buf[:_decode(buf, 0, write)]
+                del buf[:_decode(buf, 0, write, outputs.value)]
             except Exception as exc:  # a full disk: kept for the end, the rest of the pipe is read and dropped
-                error = _error(exc)
+                error = _error(exc, path)
                 buf.clear()
-        if not chunk:
+        if error is None and (chunk == b"" or time.monotonic() >= next_chunk):
+            next_chunk = time.monotonic() + CHUNK_S
+            try:
+                outputs.chunk()
+            except _Failed as exc:
+                error = _error(exc.exc, exc.path)
+        if chunk == b"":
             break
+        if chunk is None:
+            time.sleep(period_s)
+    for close, named in ((outputs.close if error is None else None, None), (log.stop if log else None, path)):
+        if close is None:
+            continue
+        try:
+            close()
+        except _Failed as exc:
+            error = error or _error(exc.exc, exc.path)
+        except Exception as exc:
+            error = error or _error(exc, named)
+    written = (log.frames + log.state_changes) if log is not None else 0
     try:
-        log.stop()
-    except Exception as exc:
-        error = error or _error(exc)
-    _say({"written": log.frames + log.state_changes, "error": error})
+        _say({"written": written, "rows": outputs.rows, "error": error})
+    except OSError:  # the run's process is gone: nobody will read the spool
+        if config.get("spool"):
+            shutil.rmtree(config["spool"], ignore_errors=True)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(_child(sys.argv[1], sys.argv[2], float(sys.argv[3])))
+    sys.exit(_child(json.loads(sys.argv[1])))
