@@ -168,10 +168,11 @@ class RealtimeLink:
         """The Unix time of schedule time 0: arrival events are reported in schedule time from then on."""
         self._origin = float(origin)
 
-    def wait_until(self, deadline: float, spin_s: float) -> bool:
+    def wait_until(self, deadline: float, spin_s: float, recv: Any = None) -> bool:
         """Wait until ``deadline`` (``time.perf_counter()``) unless the plant's bus receives a frame first;
-        True when one came (it is then the next event, at its own reception time)."""
-        msg = recv_until(self._buses["plant"], deadline, spin_s)
+        True when one came (it is then the next event, at its own reception time). ``recv``: the waiting, as
+        :func:`recv_until` (a loop's pacer, hil.realtime.health)."""
+        msg = (recv or recv_until)(self._buses["plant"], deadline, spin_s)
         if msg is None:
             return False
         msg.timestamp = rx_time(msg)

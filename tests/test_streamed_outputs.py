@@ -4,11 +4,13 @@ rerun's reader returns it against the whole-run computation (recorder.series_val
 for value."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pyarrow.compute as pc
 import pytest
@@ -20,6 +22,7 @@ from hil.outputs.recorder import (
     ROW_COLUMNS,
     SERIES,
     can_node_series,
+    read_trace,
     series_values,
     time_ns,
     write_trace,
@@ -109,28 +112,88 @@ def test_spooled_series_are_the_values_sent(lockstep, streamed):
     assert w.spooled("lateness").size == 0
 
 
-def _read(reader, entity: str) -> tuple[np.ndarray, np.ndarray]:
-    col = f"{entity}:Scalars:scalars"
-    table = reader.select("sim_time", col).to_arrow_table()
-    table = table.filter(pc.invert(pc.is_null(table[col])))
-    return table["sim_time"].cast("int64").to_numpy(), np.array([v[0] for v in table[col].to_pylist()])
+def _read_all(path: Path, entities: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """entity -> (sim_time in ns, values) as rerun's dataframe reader returns them (one query for all)."""
+    reader = RrdReader(str(path)).stream().collect().reader("sim_time")
+    cols = [f"{e}:Scalars:scalars" for e in entities]
+    table = reader.select("sim_time", *cols).to_arrow_table()
+    ns = table["sim_time"].cast("int64").to_numpy()
+    out = {}
+    for e, col in zip(entities, cols):
+        present = pc.invert(pc.is_null(table[col])).to_numpy(zero_copy_only=False)
+        out[e] = ns[present], np.array([v[0] for v in table[col].filter(present).to_pylist()], dtype=float)
+    return out
 
 
 def test_recording_holds_every_series_of_the_whole_run(lockstep, streamed):
     _, out = streamed
-    subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(out / "recording.rrd")], check=True,
-                   capture_output=True)
     t = lockstep.trace["t"]
-    reader = RrdReader(str(out / "recording.rrd")).stream().collect().reader("sim_time")
-    for s in SERIES:
-        ns, v = _read(reader, s.entity)
-        assert np.array_equal(ns, time_ns(t)), s.entity
-        assert np.allclose(v, series_values(lockstep.trace, s.column), rtol=0, atol=1e-12, equal_nan=True), s.entity
-    ns, v = _read(reader, LATENCY.entity)
-    assert np.array_equal(ns, time_ns(np.asarray(lockstep.frame_t)))
-    assert np.allclose(v, np.asarray(lockstep.frame_latency) * 1e6, rtol=1e-12)
     nodes = can_node_series(lockstep.history, t)
     assert nodes
+    got = _read_all(out / "recording.rrd", [s.entity for s in SERIES] + [LATENCY.entity] + [s.entity for s, _ in nodes])
+    for s in SERIES:
+        ns, v = got[s.entity]
+        assert np.array_equal(ns, time_ns(t)), s.entity
+        assert np.array_equal(v, series_values(lockstep.trace, s.column), equal_nan=True), s.entity
+    ns, v = got[LATENCY.entity]
+    assert np.array_equal(ns, time_ns(lockstep.frame_t))
+    assert np.allclose(v, lockstep.frame_latency * 1e6, rtol=1e-12)
     for s, expected in nodes:
-        ns, v = _read(reader, s.entity)
+        ns, v = got[s.entity]
         assert np.array_equal(ns, time_ns(t)) and np.array_equal(v, expected), s.entity
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _last_t(trace: Path) -> float:
+    lines = trace.read_bytes().splitlines()
+    return float(lines[-1].split(b",")[0]) if len(lines) > 1 else -1.0
+
+
+@pytest.mark.slow
+def test_a_killed_real_time_run_leaves_its_trace_recording_and_log(tmp_path: Path) -> None:
+    """SIGKILL at 10 s of a 20 s real-time run: the writer process finishes trace.csv (every tick to within the
+    last second), recording.rrd (it verifies) and the CAN log; there is no metrics.json (the run did not end)."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli.main", "run", "--set", "run.mode=realtime",
+                             "--set", "run.duration_s=20", "--set", "run.progress=false", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    writers: list[int] = []
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and not (out / "trace.csv").exists():
+            time.sleep(0.05)
+        writers = _children(proc.pid)
+        while time.time() < deadline and _last_t(out / "trace.csv") < 9.5:  # written every half second
+            time.sleep(0.05)
+        seen = _last_t(out / "trace.csv")
+        assert 9.5 <= seen < 12 and proc.poll() is None, proc.stderr.read().decode() if proc.poll() else seen
+        time.sleep(10.0 - seen + 0.25)  # the schedule's 10 s (the trace lags it by up to half a second)
+        proc.kill()
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert writers
+    for pid in writers:  # the writer sees the end of the pipe, finishes the files and exits
+        end = time.time() + 30
+        while time.time() < end and os.path.exists(f"/proc/{pid}") and \
+                "zombie" not in Path(f"/proc/{pid}/status").read_text():
+            time.sleep(0.05)
+    trace = read_trace(out / "trace.csv")
+    t = trace["t"]
+    assert t[-1] >= 9.0  # every tick up to the last second before the kill
+    assert np.allclose(np.diff(t), 1e-3, atol=1e-9) and t[0] == 0.0005  # none missing
+    assert np.all(np.isfinite(trace["phi"])) and np.all(np.abs(trace["phi"]) < 0.5)
+    subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(out / "recording.rrd")], check=True,
+                   capture_output=True)
+    with can.BLFReader(str(out / "can.blf")) as reader:
+        stamps = [m.timestamp for m in reader]
+    assert len(stamps) > 2 * t.size and stamps[-1] - stamps[0] >= 9.0  # two frames a tick at least
+    assert not (out / "metrics.json").exists()

@@ -127,9 +127,7 @@ def timing_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
                      f"{'' if cpu is None else f', CPU {cpu}'}"
                      f"{'' if idle is None else ', idle CPUs poll' if idle == 0 else f', wake-up <= {idle} us'}"
                      f"{'  (' + refused + ')' if refused else ''}"))
-        if setup.get("cpu_steal_s"):
-            rows.append(("CPU time taken by the hypervisor", f"{setup['cpu_steal_s'] * 1e3:.0f} ms "
-                         f"(steal time of the loop's CPU: it was late then, whatever the loop did)"))
+    rows += health_rows(m.get("realtime_health"))
     if m.get("log_overflows"):
         rows.append(("CAN log frames lost (pipe full)", str(m["log_overflows"])))
     return rows
@@ -180,6 +178,40 @@ def target_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
                      f"lr 0x{hf['lr']:08X}, CFSR 0x{hf['cfsr']:08X}, HFSR 0x{hf['hfsr']:08X}, "
                      f"address 0x{hf['fault_address']:08X}; no frames from it since"))
     return rows
+
+
+def health_rows(h: Mapping[str, Any] | None) -> list[tuple[str, str]]:
+    """metrics.json realtime_health as summary rows: the loop's busy fraction and stalls, what the kernel shows
+    took its CPU, and the likely cause of a late run, named from those figures (hil.realtime.health)."""
+    if not h:
+        return []
+
+    def ms(v: float | None) -> str:
+        return "not shown" if v is None else f"{v * 1e3:.0f} ms"
+
+    busy = h.get("busy_fraction")
+    rows = [("loop busy / stalls", f"{'n/a' if busy is None else f'{100 * busy:.0f} %'} of the wall time; "
+             f"{h['stall_clusters']} stall(s), the longest {h['longest_stall_s'] * 1e3:.3g} ms"
+             + (f" ({h['spin_backoffs']} spin back-offs below the real-time throttling limit)"
+                if h.get("spin_backoffs") else "")),
+            ("CPU taken: steal / rt / cgroup", f"{ms(h.get('steal_s'))} / {ms(h.get('rt_throttled_s'))} / "
+             f"{ms(h.get('cgroup_throttled_s'))}  (host steal of the loop's CPU, real-time throttling, CPU quota)")]
+    if h.get("likely_cause"):
+        rows.append(("likely cause of the late ticks", _CAUSE_TEXT.get(h["likely_cause"], h["likely_cause"])))
+    return rows
+
+
+_CAUSE_TEXT = {
+    "host steal": "host steal: the hypervisor ran something else on the loop's CPU (a busy host; on a VM, "
+                  "polling or spinning CPUs invite it: try run.idle_latency_us = -1, run.spin_s = 0)",
+    "cgroup CPU quota": "the cgroup's CPU quota: the process used up its share of the accounting period",
+    "real-time throttling": "real-time throttling: SCHED_FIFO ran its sched_rt_runtime_us of the period and "
+                            "was stopped for the rest of it",
+    "the loop's own work": "the loop's own work: it was busy nearly all the time (a faster rate than this "
+                           "machine keeps, or spinning: lower run.spin_s)",
+    "not shown by the counters": "not shown by the counters (wake-up latency, or stalls shorter than the steal "
+                                 "counter's 10 ms ticks)",
+}
 
 
 def verdict_lines(outcomes: list[Any]) -> list[str]:

@@ -40,15 +40,34 @@ class RunBuffers:
         # each CAN node's fault confinement, as bus.channel.Channel.error_counter_history gives it (step series:
         # {node: {"t", "tec", "rec", "state"}}); None on a real bus, whose controllers keep their counters
         self.can_error_history: Mapping[str, Mapping[str, list]] | None = None
+        self._table: np.ndarray | None = None  # the rows read back from a writer's spool (:meth:`collect`)
+
+    def stream_to(self, writer: Any) -> None:
+        """Real time: every series goes to ``writer``'s streams (hil.realtime.writer) instead of memory; after the
+        writer stopped, :meth:`collect` reads them back."""
+        self.rows = self.flat = writer.stream("rows")
+        self.frame_t, self.frame_latency = writer.stream("frame_t"), writer.stream("frame_latency")
+        self.input_t, self.input_u, self.input_d = (writer.stream(n) for n in ("input_t", "input_u", "input_d"))
+
+    def collect(self, writer: Any) -> None:
+        """The streamed series, from ``writer``'s spool (after it stopped); the spool removed."""
+        self._table = writer.spooled("rows")
+        self.rows, self.flat = [], array.array("d")
+        self.frame_t, self.frame_latency = writer.spooled("frame_t"), writer.spooled("frame_latency")
+        self.input_t, self.input_u, self.input_d = (writer.spooled(n) for n in ("input_t", "input_u", "input_d"))
 
     def arrays(self) -> dict[str, np.ndarray]:
-        if self.flat:
+        if self._table is not None:
+            table = self._table
+        elif self.flat:
             table = np.frombuffer(self.flat, dtype=float).reshape(-1, len(ROW_COLUMNS))
         else:
             table = np.asarray(self.rows, dtype=float).reshape(-1, len(ROW_COLUMNS))
         return {name: table[:, i].copy() for i, name in enumerate(ROW_COLUMNS)}
 
     def __len__(self) -> int:
+        if self._table is not None:
+            return len(self._table)
         return len(self.rows) + len(self.flat) // len(ROW_COLUMNS)
 
 

@@ -209,22 +209,38 @@ class _LogWriter(CanLogWriter):
             super().stop()
 
 
-def open_can_log(sc: Scenario, out_dir: Path, *, realtime: bool = False, cpus: set[int] | None = None) -> Any:
-    """The run's CAN log (the controller's view of the bus, bus.canlog), None for ``bus.log_format = none``.
-
-    Lockstep: a writer the channel writes to directly, in simulation time. Real time: a
-    :class:`hil.realtime.writer.LogWriterProcess` on ``cpus`` (None: anywhere), whose ``start`` sets the origin once the
-    run's clock starts.
-    """
+def open_can_log(sc: Scenario, out_dir: Path) -> Any:
+    """A lockstep run's CAN log (the controller's view of the bus, bus.canlog), written by the channel directly,
+    in simulation time; None for ``bus.log_format = none``. Real time: :func:`open_realtime_writer`."""
     fmt = sc["bus.log_format"]
     if fmt == "none":
         return None
     path = Path(out_dir) / f"can.{fmt}"
     files.create_new(path)  # refused if anything, a link included, has the name
-    if realtime:
-        return LogWriterProcess(path, cpus=cpus)
     with files.naming(path, "cannot create"):
         return _LogWriter(path)
+
+
+def open_realtime_writer(sc: Scenario, out_dir: Path, *, record: bool, cpus: set[int] | None = None,
+                         node: str = "controller") -> LogWriterProcess | None:
+    """The writer process of a real-time run (hil.realtime.writer) on ``cpus``: the CAN log (with ``record``
+    and a log format), trace.csv (``record.trace``) and recording.rrd (with ``record`` and ``record.rerun``),
+    streamed from the loop, each file created here first; every stream spooled for the metrics. None when the
+    run writes none of them."""
+    out_dir = Path(out_dir)
+    fmt = sc["bus.log_format"]
+    log = out_dir / f"can.{fmt}" if record and fmt != "none" else None
+    trace = out_dir / "trace.csv" if sc["record.trace"] else None
+    rrd = out_dir / "recording.rrd" if record and sc["record.rerun"] else None
+    if log is None and trace is None and rrd is None:
+        return None
+    for path in (log, trace, rrd):
+        if path is not None:
+            files.create_new(path)  # refused if anything, a link included, has the name
+    period = sc["controller.period_s"] if node == "controller" else sc["sensor.period_s"]
+    recording = None if rrd is None else {"path": str(rrd), "pole_length": sc["plant.l"],
+                                          "recording_name": out_dir.name, "period_s": period}
+    return LogWriterProcess(log, node=node, cpus=cpus, trace=trace, recording=recording, spool=True)
 
 
 def response_metrics(t: np.ndarray, x: np.ndarray, phi: np.ndarray, interrupted: bool) -> dict[str, Any]:
@@ -293,8 +309,10 @@ def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str,
 
 
 def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buffers: RunBuffers,
-              metrics: Mapping[str, Any], *, record: bool) -> list[Path]:
-    """Write the run's files after its CAN log was closed, each atomically, metrics.json last.
+              metrics: Mapping[str, Any], *, record: bool, streamed: bool = False) -> list[Path]:
+    """Write the run's files after its CAN log was closed, each atomically, metrics.json last; ``streamed``:
+    trace.csv and recording.rrd were written while the run went (:func:`open_realtime_writer`), and are only
+    made durable here.
 
     Call it with the terminating signals held (hil.rig.signals.deferred). Raises OutputError naming the file.
     """
@@ -312,9 +330,15 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
         # the DBC with this run's scaling (encoder counts, cart and force resolution): it decodes the log exactly
         written.append(files.write_atomic(out_dir / "cartpole.dbc",
                                           lambda tmp: write_effective_dbc(codec_config(sc), tmp)))
-    if sc["record.trace"]:
+    if streamed:
+        for name, on in (("trace.csv", sc["record.trace"]), ("recording.rrd", record and sc["record.rerun"])):
+            if on:
+                with files.naming(out_dir / name):
+                    files.fsync_file(out_dir / name)
+                written.append(out_dir / name)
+    elif sc["record.trace"]:
         written.append(files.write_atomic(out_dir / "trace.csv", lambda tmp: write_trace(tmp, arrays)))
-    if record and sc["record.rerun"]:
+    if record and sc["record.rerun"] and not streamed:
         def recording(tmp: Path) -> None:
             write_rerun(tmp, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
             _check_rrd_complete(tmp)

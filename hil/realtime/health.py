@@ -409,3 +409,11 @@ class Pacer:
         if self._wait0 is None or self._wait_end is None:
             return None
         return round(self._wait_end - self._wait0, 6)
+
+
+def pacer_for(spin_s: float, report: dict[str, Any]) -> Pacer:
+    """The pacer of a loop whose real-time section granted ``report`` (hil.realtime.rt.realtime_section): with
+    the kernel's throttling limit when the loop runs SCHED_FIFO, reading the calling thread's schedstat."""
+    fifo = str(report.get("scheduler", "")).startswith("SCHED_FIFO")
+    limit, period = read_rt_limit() if fifo else (None, None)
+    return Pacer(spin_s, limit=limit, period_s=period, wait_file=schedstat_path(), fifo=fifo)

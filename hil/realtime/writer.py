@@ -215,8 +215,9 @@ class LogWriterProcess:
             self._send(b"".join(chunk), len(chunk))
 
     def stream(self, name: str) -> "Stream":
-        """A list-like for the loop (``append`` one value, ``extend`` a row): its values go to the child."""
-        return Stream(self, _SERIES_ID[name], SERIES[name], name == "rows")
+        """A list-like for the loop (``append`` one value; the rows: ``append`` or ``extend`` one row): its values
+        go to the child."""
+        return (RowStream if name == "rows" else Stream)(self, _SERIES_ID[name], SERIES[name], name == "rows")
 
     def flush_streams(self) -> None:
         """Put the streams' buffer into the pipe now (whole records; refused whole when the pipe is full)."""
@@ -366,6 +367,15 @@ class Stream:
                 w.flush_streams()
         elif len(w._pending) >= _FULL_BYTES:
             w.flush_streams()
+
+
+class RowStream(Stream):
+    """The rows' stream: ``append`` takes a row too (as a list of tuples would)."""
+
+    __slots__ = ()
+
+    def append(self, row: tuple[float, ...]) -> None:  # type: ignore[override]
+        self.extend(row)
 
 
 def _import_path() -> str:

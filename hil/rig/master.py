@@ -21,7 +21,7 @@ import numpy as np
 
 from bus.channel import LOG_BATCH, REALTIME_LOG_BATCH
 from hil.outputs.recorder import RunBuffers
-from hil.realtime import rt
+from hil.realtime import health, rt
 from hil.rig import signals
 from hil.rig.scenario import Scenario
 
@@ -132,17 +132,24 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
                 out_dir = Path(out_dir)
                 out_dir.mkdir(parents=True, exist_ok=True)
                 scenario.save(out_dir / "scenario.toml", header=toml_header(rig.provenance))
-                if record:  # real time: written by a writer process, off the loop (hil.realtime.writer)
-                    log = outputs.open_can_log(scenario, out_dir, realtime=realtime,
-                                               cpus=rt.writer_cpus(rt.pick_cpu(scenario["run.cpu"])))
+                if realtime:  # every file written by a writer process, streamed off the loop (hil.realtime.writer)
+                    log = outputs.open_realtime_writer(scenario, out_dir, record=record,
+                                                       cpus=rt.writer_cpus(rt.pick_cpu(scenario["run.cpu"])))
+                    if log is not None and log.path is not None:
+                        rig.link.attach_log(log, batch=REALTIME_LOG_BATCH)
+                elif record:
+                    log = outputs.open_can_log(scenario, out_dir)
                     if log is not None:
-                        rig.link.attach_log(log, batch=REALTIME_LOG_BATCH if realtime else LOG_BATCH)
+                        rig.link.attach_log(log, batch=LOG_BATCH)
     except BaseException:
         with signals.deferred():
             _close(rig, log)
         raise
     buffers = RunBuffers()
-    loop = _Loop(rig, buffers, log, progress=progress)
+    streamed = realtime and log is not None  # nothing of the run held in memory: a killed run leaves its files
+    if streamed:
+        buffers.stream_to(log)
+    loop = _Loop(rig, buffers, log, progress=progress, streamed=streamed)
     interrupted = bool(early)
     lost: ConnectionError | None = None
     rt_report: dict[str, Any] = {}
@@ -150,7 +157,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     try:
         if not interrupted:
             with _collector_paused(), _realtime_section(scenario) as rt_report:
-                loop.run()
+                loop.run(rt_report)
     except KeyboardInterrupt:  # SIGINT, SIGTERM or SIGHUP (hil.rig.signals): finish the files
         interrupted = True
     except ConnectionError as exc:  # a target that stopped answering (PIL): the files, then its error line
@@ -169,13 +176,14 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
         metrics["provenance"] = rig.provenance
         if realtime:
             metrics.update(_realtime_metrics(loop.actuation, rt_report, log))
+            metrics["realtime_health"] = health.health_metrics(loop.lateness, loop.health_deltas, loop.pacer)
         if hasattr(rig.firmware, "target_metrics"):  # processor-in-the-loop: the target's sizes and costs
             metrics["target"] = rig.firmware.target_metrics()
             if scenario["controller.sil_compare"] and not interrupted:  # and its SIL twin (hil.rig.pil)
                 from hil.rig.pil import sil_difference
 
                 metrics["sil_difference"] = sil_difference(scenario, arrays, fmu_path=rig.fmu_path)
-        files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record) \
+        files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record, streamed=streamed) \
             if out_dir is not None else []
     interrupted = interrupted or bool(late)
     if lost is not None:
@@ -187,15 +195,22 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
 
 
 def _close(rig: Rig, log: Any, loop: "_Loop | None" = None) -> dict[str, Any]:
-    """Close the CAN log (its last frames flushed; in real time, the writer process finishing the file) and the
-    rig; the loop's counters, taken before closing."""
+    """Close the CAN log (its last frames flushed; in real time, the writer process finishing every file, its
+    streams then read back) and the rig; the loop's counters, taken before closing."""
     try:
         if log is not None:
             try:
                 rig.link.flush_log()
+                if loop is not None and loop.streamed:
+                    ch = rig.link.channel
+                    log.finish(ch.error_counter_history() if hasattr(ch, "error_counter_history") else None)
             finally:
                 log.stop()
+            if loop is not None and loop.streamed:
+                loop.collect(log)
     finally:
+        if getattr(log, "spool", None):
+            log.remove_spool()
         stats = loop.stats() if loop is not None else {}
         rig.close()
     return stats
@@ -204,17 +219,25 @@ def _close(rig: Rig, log: Any, loop: "_Loop | None" = None) -> dict[str, Any]:
 class _Loop:
     """The event loop itself, kept in one method with local variables for speed."""
 
-    def __init__(self, rig: Rig, buffers: RunBuffers, log: Any, *, progress: bool) -> None:
+    def __init__(self, rig: Rig, buffers: RunBuffers, log: Any, *, progress: bool, streamed: bool = False) -> None:
         self.rig = rig
         self.buffers = buffers
         self.log = log
         self.progress = progress
-        self.lateness: list[float] = []
-        self.actuation: list[float] = []  # real time: reception to application of each ForceCommand, s
+        self.streamed = streamed  # real time: the series go to the writer process (log), not to memory
+        self.lateness: Any = log.stream("lateness") if streamed else []
+        self.actuation: Any = log.stream("actuation") if streamed else []  # reception to application, s
+        self.pacer: health.Pacer | None = None  # real time: the waits, the busy fraction, the spin's back-off
+        self.health_deltas: dict[str, Any] = {}  # real time: the kernel's counters over the loop
         self.sent = 0
         self.delivered = 0
         self.rejected_plant = 0
         self.sim_time = 0.0
+
+    def collect(self, log: Any) -> None:
+        """The streamed series read back from the stopped writer process (buffers, lateness, actuation)."""
+        self.buffers.collect(log)
+        self.lateness, self.actuation = log.spooled("lateness"), log.spooled("actuation")
 
     def stats(self) -> dict[str, Any]:
         ch = self.rig.link.channel
@@ -240,13 +263,25 @@ class _Loop:
             **(ch.metrics(self.rig.rig_names()) if hasattr(ch, "metrics") else {}),
         }
 
-    def run(self) -> None:
-        from bus.channel import data_frame
-        from hil.rig.disturbance import white_noise_samples
-
+    def run(self, report: dict[str, Any] | None = None) -> None:
+        """The loop; in real time, paced by a :class:`hil.realtime.health.Pacer` for the scheduling ``report``
+        granted (hil.realtime.rt), the kernel's counters read around it."""
         if self.rig.scenario["run.mode"] != "realtime":
             self._run_lockstep()
             return
+        self.pacer = health.pacer_for(self.rig.scenario["run.spin_s"], report or {})
+        cpu = (report or {}).get("cpu")
+        before = health.Counters.read(cpu)
+        try:
+            self._run_realtime()
+        finally:
+            self.pacer.finish()
+            self.health_deltas = health.counter_deltas(before, health.Counters.read(cpu))
+
+    def _run_realtime(self) -> None:
+        from bus.channel import data_frame
+        from hil.rig.disturbance import white_noise_samples
+
         rig, sc, buf = self.rig, self.rig.scenario, self.buffers
         plant, io, fw, link = rig.plant, rig.io, rig.firmware, rig.link
         t_end = sc["run.duration_s"]
@@ -254,6 +289,7 @@ class _Loop:
         phase = sc["controller.phase"] * tc
         realtime = sc["run.mode"] == "realtime"
         spin_s = sc["run.spin_s"]
+        wait_until, recv_until = self.pacer.wait_until, self.pacer.recv_until
         if sc["disturbance.kind"] == "white":
             d_step = sc["disturbance.sample_s"]
             d_samples = white_noise_samples(sc["disturbance.power"], d_step, t_end, sc["run.seed"]).tolist()
@@ -293,8 +329,8 @@ class _Loop:
                 break
             if realtime:
                 if not polls:
-                    _wait_until(wall0 + t, spin_s)
-                elif link.wait_until(wall0 + t, spin_s):
+                    wait_until(wall0 + t)
+                elif link.wait_until(wall0 + t, spin_s, recv=recv_until):
                     continue  # a frame came first: it is the next event, at its reception time
             rig.now = t
             self.sim_time = t
@@ -527,15 +563,6 @@ def _collector_paused() -> Iterator[None]:
         gc.unfreeze()
         if was_enabled:
             gc.enable()
-
-
-def _wait_until(deadline: float, spin_s: float) -> None:
-    """Sleep until shortly before the deadline, then spin (time.sleep alone wakes up to ms late)."""
-    remaining = deadline - time.perf_counter()
-    if remaining > spin_s:
-        time.sleep(remaining - spin_s)
-    while time.perf_counter() < deadline:
-        pass
 
 
 def _progress_bar(total: float) -> Any:
