@@ -16,6 +16,8 @@ BENCHMARKS = {
     "realtime": "real time at 1 kHz in A/B rounds of settings (--vs), optionally beside a CPU hog (--hog): late "
                 "ticks, lateness, busy fraction, steal, throttling, load",
     "pil": "a 10 s lockstep processor-in-the-loop run (QEMU) against its host twin: wall time, round trip, instructions",
+    "soak": "a 10-minute real-time run with full recording: resident memory of the run and its writer, minute by "
+            "minute",
     "sweep": "a sweep run against simulate_fmu, runs/s on 1 and 2 Dask workers, the sweep machinery's overhead",
 }
 

@@ -12,7 +12,8 @@ A loop on a shared host is late for one of four reasons, each with its own count
   SCHED_FIFO loop alone at its priority on its pinned CPU waits on the run queue only then (and for a few
   microseconds at each wake-up), so the thread's run-queue wait (``/proc/self/task/TID/schedstat``, its second
   field), read every :data:`SLOT_S` by the pacer, counts as throttling in the slots where it exceeds
-  :data:`THROTTLE_WAIT_S`;
+  :data:`THROTTLE_WAIT_S` while the loop's busy fraction over the last period was within :data:`NEAR_LIMIT` of
+  the limit (a wait far from it is the host's: a woken thread whose virtual CPU is stolen waits too);
 - **the loop's own work**: its busy fraction (the share of wall time it was not asleep) near 1.
 
 Every reader is a pure function of the file's text, beside a function that reads the kernel's file (None when it
@@ -34,6 +35,7 @@ from typing import Any, Callable, Sequence
 LATE_S = 0.5e-3  # a tick later than this is a deadline miss (metrics.json: deadline_misses)
 SLOT_S = 0.05  # the pacer's accounting slot: the busy time is bounded per slot
 THROTTLE_WAIT_S = 2e-3  # a slot's run-queue wait beyond this is throttling, not wake-ups (a few us each)
+NEAR_LIMIT = 0.03  # ... when the loop's busy fraction over the last period was within this of the limit
 LATE_SHARE = 1e-3  # a run with more of its ticks late than this is a late run, whose cause is named
 EXPLAINS = 0.25  # a counter explains a late run when it shows at least this share of the time the stalls lost
 
@@ -344,12 +346,14 @@ class Pacer:
         length = now - self._slot_start
         self._recent.append((length, length - (self.asleep - self._slot_asleep)))
         span = sum(x for x, _ in self._recent)
+        recent = sum(b for _, b in self._recent) / span if span > 0 else 0.0  # over about the last period
         if span >= self.slot_s * self._recent.maxlen:
-            self.busiest = max(self.busiest, sum(b for _, b in self._recent) / span)
+            self.busiest = max(self.busiest, recent)
         self._slot_start, self._slot_asleep, self._cut = now, self.asleep, False
         if self._wait_fd >= 0:
             wait = self._read_wait()
-            if wait is not None and self._wait_slot is not None and wait - self._wait_slot > THROTTLE_WAIT_S:
+            if wait is not None and self._wait_slot is not None and wait - self._wait_slot > THROTTLE_WAIT_S \
+                    and self.limit is not None and recent >= self.limit - NEAR_LIMIT:
                 self._throttled += wait - self._wait_slot
             self._wait_slot = wait
 
