@@ -276,3 +276,16 @@ def test_recv_until_blocks_in_the_driver_then_polls() -> None:
     assert pacer.recv_until(bus, 1e-3) is None
     assert bus.timeouts[0] == pytest.approx(0.7e-3, abs=1e-5) and set(bus.timeouts[1:]) == {0}
     assert clock.t >= 1e-3 and pacer.asleep == pytest.approx(0.7e-3, abs=1e-5)
+
+
+def test_the_summary_names_the_cause_from_the_figures() -> None:
+    from hil.cli.run import health_rows
+
+    m = health.health_metrics(_stalled_series(20, 0.1, 1.0), {"steal_s": 1.6, "cgroup_throttled_s": 0.0,
+                                                              "cgroup_nr_throttled": 0}, None)
+    rows = dict(health_rows(m))
+    assert rows["likely cause of the late ticks"].startswith("host steal")
+    assert rows["CPU taken: steal / rt / cgroup"].startswith("1600 ms / not shown / 0 ms")
+    assert "19 stall(s), the longest 100 ms" in rows["loop busy / stalls"]
+    on_time = health.health_metrics([10e-6] * 1000, {"steal_s": 0.0}, None)
+    assert "likely cause of the late ticks" not in dict(health_rows(on_time)) and health_rows(None) == []

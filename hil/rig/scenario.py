@@ -144,8 +144,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "seed": Key(0, int, _in(0, SEED_MAX, text="in [0, 2^64 - 1]"), "", "seed of every random source of the run"),
         "mode": Key("lockstep", str, _one_of("lockstep", "realtime"), "",
                     "lockstep: as fast as possible in simulated time; realtime: paced to the wall clock"),
-        "spin_s": Key(0.0003, float, _in(0.0, 0.01), "", "real time: sleep until this long before a deadline, then spin",
-                      "s"),
+        "spin_s": Key(0.0, float, _in(0.0, 0.01), "",
+                      "real time: sleep until this long before a deadline, then spin (0 = sleep to it; spinning "
+                      "pays on a dedicated host with isolated CPUs)", "s"),
         "progress": Key(True, bool, None, "", "show a progress bar while the run goes (cartpole-hil run)"),
         "wait_s": Key(30.0, float, _in(0.1, 3600.0), "",
                       "plant/controller node: give up after this long without the other side", "s"),
