@@ -41,6 +41,7 @@ import numpy as np
 from can.io import blf as _blf
 from can.io import mf4 as _mf4
 
+from bus import pycan
 from bus.channel import STATE_NAMES, BusStateChange
 from bus.errors import BusError
 
@@ -78,6 +79,8 @@ class CanLogWriter(can.Listener):
         # BLF at zlib level 1: a fifth less writer time than the default level, files about 40% larger
         options = {"compression_level": 1} if suffix == ".blf" else {}
         writer_type = _BlfWriter if suffix == ".blf" else can.ASCWriter
+        if suffix == ".mf4":
+            pycan.enable_mf4()  # asammdf, only for an MF4 log (bus.pycan: python-can may be imported without it)
         try:
             self._writer = (_Mf4Writer if suffix == ".mf4" else writer_type)(self.path, channel=channel, **options)
         except OSError as exc:

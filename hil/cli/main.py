@@ -17,6 +17,7 @@ import importlib
 import sys
 from typing import NoReturn, Sequence
 
+from bus import pycan
 from hil.errors import USER_ERRORS, OutputError
 from hil.rig import signals
 
@@ -97,6 +98,7 @@ def _main(argv: list[str]) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    pycan.import_can()  # before the command imports python-can: without asammdf (0.5 s), MF4 logs load it
     module = importlib.import_module(args._module)
     runner = getattr(module, f"run_{_ident(args._command)}", None) or module.run
     try:

@@ -6,12 +6,11 @@ import datetime as _dt
 from pathlib import Path
 from typing import Any, Mapping
 
-from hil.outputs import rundir as outputs
 from hil.realtime.rt import refusals
-from hil.rig import expect
-from hil.rig.expect import junit_path
-from hil.rig.master import run_scenario
-from hil.rig.scenario import SCHEMA, example_names, load_scenario
+
+# The rig (hil.rig.scenario, master, expect; hil.outputs.rundir) is imported where a run starts, in the functions
+# below, not here: the parser (`run --help`, a usage error) needs none of it, and it pulls in numpy, scipy,
+# python-can, cantools and FMPy, about a second (docs/ARCHITECTURE.md, "Start-up").
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,6 +30,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the [expect] verdict as a JUnit XML report (one test case per expectation)")
 
 
+def junit_path(text: str) -> Path:
+    """``--junit``'s check (hil.rig.expect.junit_path), imported only when the option is given (see above)."""
+    from hil.rig.expect import junit_path as check
+
+    return check(text)
+
+
 def _out_dir(text: str) -> Path:
     if not text.strip():
         raise argparse.ArgumentTypeError("must name a folder, got an empty name")
@@ -38,6 +44,8 @@ def _out_dir(text: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.rig.scenario import SCHEMA, example_names, load_scenario  # the rig: see the note at the top
+
     if args.list:
         print("shipped scenarios:", ", ".join(example_names()))
         for section, keys in SCHEMA.items():
@@ -52,6 +60,9 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("logs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
     if scenario["run.mode"] == "realtime" and scenario["controller.firmware"].startswith("qemu-"):
         return _run_realtime_pil(args, scenario, out)
+    from hil.outputs import rundir as outputs  # the rig: see the note at the top
+    from hil.rig.master import run_scenario
+
     with outputs.claim_out_dir(out, overwrite=args.overwrite):  # locked until the files are finished
         result = run_scenario(scenario, out, progress=(not args.quiet) and scenario["run.progress"])
         outcomes = verdict(scenario, result.metrics, args.junit, suite=f"run {scenario.source}")
@@ -63,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
 
 def verdict(sc: Any, metrics: Mapping[str, Any], junit: Path | None, *, suite: str) -> list[Any]:
     """Check the scenario's [expect] section against the metrics; with ``junit``, write the JUnit report."""
+    from hil.rig import expect  # the rig: see the note at the top
+
     outcomes = expect.check(sc, metrics)
     if junit is not None:
         expect.write_junit(junit, outcomes, suite=suite, time_s=metrics.get("wall_time_s") or 0.0)
@@ -135,6 +148,7 @@ def timing_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
 
 def _run_realtime_pil(args: argparse.Namespace, scenario: Any, out: Path) -> int:
     """Real-time processor-in-the-loop: the plant node against the target ticking on its SysTick (hil.rig.pil)."""
+    from hil.outputs import rundir as outputs  # the rig: see the note at the top
     from hil.rig.pil import run_realtime
 
     with outputs.claim_out_dir(out, overwrite=args.overwrite):

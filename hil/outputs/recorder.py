@@ -89,7 +89,12 @@ def write_trace_rows(f: Any, arrays: Mapping[str, np.ndarray]) -> None:
     import pyarrow as pa
     import pyarrow.csv as pa_csv
 
-    table = pa.table({name: np.asarray(arrays[name], dtype=float) for name in TRACE_COLUMNS})
+    # each column wraps the array's own bytes (Array.from_buffers): pa.table() and pa.array() would first ask
+    # whether the data is a pandas object, importing pandas for nothing (docs/ARCHITECTURE.md, "Start-up")
+    columns = [np.ascontiguousarray(arrays[name], dtype=np.float64) for name in TRACE_COLUMNS]
+    table = pa.Table.from_arrays(
+        [pa.Array.from_buffers(pa.float64(), len(c), [None, pa.py_buffer(c)]) for c in columns],
+        names=list(TRACE_COLUMNS))
     if table.num_rows:
         pa_csv.write_csv(table, f, pa_csv.WriteOptions(include_header=False))
 

@@ -1,0 +1,76 @@
+"""Start-up: what a command imports before it needs it (each case in a fresh interpreter, since this one has
+imported everything). The times themselves are `cartpole-hil bench startup`'s (docs/ARCHITECTURE.md, "Start-up")."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _python(code: str, *args: str) -> str:
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code), *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_run_help_imports_none_of_the_rig():
+    out = _python("""
+        import json, runpy, sys
+        sys.argv = ["cartpole-hil", "run", "--help"]
+        try:
+            runpy.run_module("hil.cli", run_name="__main__")
+        except SystemExit:
+            pass
+        heavy = ("numpy", "scipy", "can", "cantools", "fmpy", "pyarrow", "rerun", "hil.rig.scenario")
+        print(json.dumps([m for m in heavy if m in sys.modules]))
+    """)
+    assert "--junit" in out  # the whole help was printed
+    assert json.loads(out.strip().splitlines()[-1]) == []
+
+
+def test_python_can_without_asammdf_then_an_mf4_log_that_asammdf_and_python_can_read(tmp_path):
+    """bus.pycan: python-can imported without its MF4 support, asammdf not loaded; then an MF4 log written through
+    bus.canlog (which enables it) reads back, frame for frame, with asammdf itself and with python-can's reader,
+    whose class is still the one can.MF4Reader names."""
+    out = _python("""
+        import json, sys
+        from bus import pycan
+        can = pycan.import_can()
+        before = ["asammdf" in sys.modules, "pandas" in sys.modules, pycan.mf4_enabled()]
+        from bus.canlog import CanLogWriter
+        path = sys.argv[1]
+        log = CanLogWriter(path)
+        frames = [(0x10 + i, bytes([i, 255 - i, 7])) for i in range(20)]
+        for i, (can_id, data) in enumerate(frames):
+            log.write(can.Message(timestamp=0.001 * i, arbitration_id=can_id, data=data, is_extended_id=False))
+        log.stop()
+        import can.io.mf4 as mf4
+        same_class = can.MF4Reader is mf4.MF4Reader and can.io.MF4Writer is mf4.MF4Writer
+        with can.MF4Reader(path) as r:
+            back = [(m.arbitration_id, bytes(m.data)) for m in r]
+        print(json.dumps({"before": before, "after": pycan.mf4_enabled(), "same_class": same_class,
+                          "ok": back == frames, "n": len(back)}))
+    """, str(tmp_path / "log.mf4"))
+    got = json.loads(out.strip().splitlines()[-1])
+    assert got == {"before": [False, False, False], "after": True, "same_class": True, "ok": True, "n": 20}
+    from asammdf import MDF  # an independent reader of the file
+
+    with MDF(str(tmp_path / "log.mf4")) as mdf:
+        ids = mdf.get("CAN_DataFrame.ID").samples.tolist()
+    assert ids == [0x10 + i for i in range(20)]
+
+
+def test_a_program_that_imported_python_can_first_keeps_its_mf4_support():
+    out = _python("""
+        import can
+        from bus import pycan
+        assert pycan.import_can() is can and pycan.mf4_enabled()
+        pycan.enable_mf4()
+        print("ok")
+    """)
+    assert out.strip() == "ok"
