@@ -137,6 +137,8 @@ class RealtimeLink:
     """
 
     polls = True  # deliveries are not known in advance: the master polls at every event
+    #: Log the frames of other senders (a restbus) the log's node receives too, as Rx frames.
+    log_foreign = False
 
     def __init__(self, interface: str, channel: str, bitrate: int | None = None, *,
                  expiry_s: float = 1.0, **options: Any) -> None:
@@ -260,8 +262,10 @@ class RealtimeLink:
                 if msg.is_error_frame or not msg.is_rx:
                     continue  # error frames; our own frames echoed back
                 sent = self._match(node, (msg.arbitration_id, bytes(msg.data)))
-                if sent is None:
-                    continue  # not one of ours (another device on the bus), or already expired
+                if sent is None:  # not one of ours (another device on the bus, a restbus), or already expired
+                    if self.log_foreign and out is not None and self._log is not None and node == self._log_node:
+                        self._log.on_message_received(msg)
+                    continue
                 latency = msg.timestamp - sent.t
                 stats.on_frame(latency, frame_bits(msg.arbitration_id, bytes(msg.data)))
                 if out is None:

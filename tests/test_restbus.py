@@ -210,3 +210,18 @@ def test_no_restbus_no_new_keys(tmp_path):
     sc = load_scenario(None, {"run.duration_s": 0.05, "run.progress": False})
     res = run_scenario(sc, None, record=False)
     assert "restbus" not in res.metrics and "latency_by_message" not in res.metrics
+
+
+@pytest.mark.parametrize("phase, seed, sets", [
+    ("random", 1, {}), ("random", 7, {"bus.jitter_s": 2e-5}), ("zero", 3, {}),
+    ("random", 4, {"bus.bitrate": 500000, "restbus.nodes": ["ABS_ESC", "IPMA_ADAS", "PSCM"]}),
+])
+def test_measured_latencies_within_the_bound_of_the_analysis(phase, seed, sets):
+    sc = load_scenario("restbus_ford", {"run.duration_s": 0.4, "run.progress": False, "run.seed": seed,
+                                        "restbus.phase": phase, **sets})
+    res = run_scenario(sc, None, record=False)
+    lat = res.metrics["latency_by_message"]
+    assert set(lat) == {"EncoderAngle", "ForceCommand", "ControllerStatus"}
+    for name, d in lat.items():
+        assert d["frames"] > 0
+        assert d["max_s"] <= d["bound_s"], (name, d)

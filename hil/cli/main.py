@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("hil.cli.run", "run a HIL scenario: plant FMU, CAN bus and controller firmware together"),
     "plant": ("hil.cli.nodes", "run the plant node alone in real time on a python-can bus"),
     "controller": ("hil.cli.nodes", "run the controller node alone in real time on a python-can bus"),
+    "bus-analysis": ("hil.cli.analysis", "worst-case response times of the rig's messages on its bus, with the "
+                     "restbus (CAN schedulability analysis, Davis et al. 2007)"),
     "view": ("hil.cli.view", "open a run's recording.rrd in the rerun viewer"),
     "sweep": ("hil.cli.sweep", "run a sweep or Monte-Carlo study of scenario keys on Dask (results table, plots)"),
     "compare": ("hil.outputs.compare", "compare runs: metrics side by side, where their traces first differ, one viewer"),

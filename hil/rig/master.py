@@ -71,8 +71,11 @@ class Rig:
             self.firmware = make_firmware(sc, self._clock, gains=self.gains)
             self.restbus = restbus_plan(sc)  # None without restbus.dbc
             channel = channel_config(sc, self.restbus)  # refuses an overloaded bus
+            self.restbus_sender = None
             if _on_real_bus(sc):
                 self.link = _realtime_link(sc)
+                if self.restbus is not None:
+                    self.restbus_sender = _restbus_sender(sc, self.restbus, self.link)
             else:
                 self.link = LockstepLink(channel, channel=None if self.restbus is None else
                                          RestbusChannel(channel, self.restbus))
@@ -85,19 +88,45 @@ class Rig:
     def _clock(self) -> float:
         return self.now
 
-    def rig_names(self) -> dict[int, str]:
-        """The rig's messages by frame ID."""
-        from hil.rig.wiring import rig_messages
+    def restbus_metrics(self) -> dict[str, Any]:
+        """metrics.json ``restbus`` and ``latency_by_message`` of a restbus run on the channel model (each rig
+        message's measured latency beside its bound, ``bound_s``: bus.analysis's worst-case response time as
+        the channel delivers), nothing otherwise."""
+        from bus.analysis import delivery_bound_s
+        from hil.rig.wiring import bus_analysis, rig_messages
 
-        return {can_id: name for name, can_id, _, _ in rig_messages(self.scenario)}
+        ch = self.link.channel
+        if self.restbus_sender is not None:  # a real bus: what the restbus process sent, and how late at worst
+            from bus.restbus import plan_metrics
+
+            return {"restbus": {**plan_metrics(self.restbus, self.restbus_sender.restbus_sent),
+                                "late_max_s": self.restbus_sender.late_max_s}}
+        if self.restbus is None or not hasattr(ch, "metrics"):
+            return {}
+        sc = self.scenario
+        out = ch.metrics({can_id: name for name, can_id, _, _ in rig_messages(sc)})
+        for name, r in bus_analysis(sc, self.restbus).items():
+            out["latency_by_message"][name]["bound_s"] = delivery_bound_s(r, sc["bus.bitrate"], sc["bus.latency_s"],
+                                                                          sc["bus.jitter_s"])
+        return out
+
+    def start_restbus(self) -> None:
+        """On a real bus: start the restbus process (its own clock; the vehicle's ECUs are not in step with the
+        rig either)."""
+        if self.restbus_sender is not None:
+            self.restbus_sender.start(time.time())
 
     def close(self) -> None:
         try:
-            self.link.shutdown()
+            if self.restbus_sender is not None:
+                self.restbus_sender.stop()
         finally:
-            _close_firmware(self.firmware)
-            if self._own_plant:
-                self.plant.close()
+            try:
+                self.link.shutdown()
+            finally:
+                _close_firmware(self.firmware)
+                if self._own_plant:
+                    self.plant.close()
 
 
 def _close_firmware(fw: Any) -> None:
@@ -150,6 +179,12 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     if streamed:
         buffers.stream_to(log)
     loop = _Loop(rig, buffers, log, progress=progress, streamed=streamed)
+    try:
+        rig.start_restbus()
+    except BaseException:
+        with signals.deferred():
+            _close(rig, log)
+        raise
     interrupted = bool(early)
     lost: ConnectionError | None = None
     rt_report: dict[str, Any] = {}
@@ -260,7 +295,7 @@ class _Loop:
             "firmware": self.rig.firmware.counters(),
             "ioboard": {"frames_accepted": self.rig.io.frames_accepted, "frames_rejected": self.rig.io.frames_rejected,
                         "e2e_status": self.rig.io.e2e_status()},
-            **(ch.metrics(self.rig.rig_names()) if hasattr(ch, "metrics") else {}),
+            **self.rig.restbus_metrics(),
         }
 
     def run(self, report: dict[str, Any] | None = None) -> None:
@@ -530,6 +565,20 @@ def _realtime_link(sc: Scenario) -> Any:
                               f"does its own timing and faults; leave bus.channel empty to inject them")
     interface, channel, bitrate, options = bus_args(sc)
     return RealtimeLink(interface, channel, bitrate, **options)
+
+
+def _restbus_sender(sc: Scenario, plan: Any, link: Any) -> Any:
+    """The restbus of a run on a real bus: a process of its own off the loop's CPU; the plant's bus, whose
+    frames wake the loop, then takes the rig's IDs only (an acceptance filter, as a plant's controller has)."""
+    from bus.restbus import RestbusSender
+    from hil.realtime.nodes import bus_args
+    from hil.rig.wiring import rig_messages
+
+    ids = [can_id for _, can_id, _, _ in rig_messages(sc)]
+    link.log_foreign = True  # the CAN log shows the restbus's frames as the controller receives them
+    link.bus("plant").set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
+    return RestbusSender(plan, bus_args(sc), t_end=sc["run.duration_s"], spin_s=sc["run.spin_s"],
+                         cpus=rt.writer_cpus(rt.pick_cpu(sc["run.cpu"])) or ())
 
 
 def _realtime_section(sc: Scenario) -> Any:

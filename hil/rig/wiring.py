@@ -7,8 +7,9 @@ from typing import Any, Callable
 
 from bus.channel import ChannelConfig
 from bus.codec import CodecConfig, FrameLayout
-from bus.restbus import check_collisions, load_plan, resolve_dbc
-from bus.timing import offered_load
+from bus.analysis import AnalysedMessage, response_times
+from bus.restbus import arbitration_key, check_collisions, load_plan, resolve_dbc
+from bus.timing import offered_load, worst_case_bits
 from controller.cfirmware import CFirmware
 from controller.design import DesignConfig, cached_design, load_gains
 from controller.firmware import Firmware
@@ -94,6 +95,21 @@ def restbus_plan(sc: Scenario) -> Any:
                      fd_as_classic=sc["restbus.fd_as_classic"])
     check_collisions(plan, {name: can_id for name, can_id, _, _ in rig_messages(sc)})
     return plan
+
+
+def bus_analysis(sc: Scenario, plan: Any = None) -> dict[str, Any]:
+    """Worst-case response time (bus.analysis, Davis et al. 2007) of each of the rig's messages on the
+    scenario's bus, beside the restbus ``plan``'s messages (default: the scenario's), every frame at its
+    worst-case stuffing: ``{name: ResponseTime}`` in the rig's order."""
+    plan = restbus_plan(sc) if plan is None else plan
+    msgs = [AnalysedMessage(name, arbitration_key(can_id, False), period, worst_case_bits(dlc))
+            for name, can_id, dlc, period in rig_messages(sc)]
+    if plan is not None:
+        msgs += [AnalysedMessage(m.name, arbitration_key(m.frame_id, m.extended), m.period_s, m.worst_case_bits)
+                 for m in plan.messages]
+    rig = [name for name, *_ in rig_messages(sc)]
+    result = response_times(msgs, sc["bus.bitrate"], names=rig)
+    return {name: result[name] for name in rig}
 
 
 def channel_config(sc: Scenario, plan: Any = None) -> Any:

@@ -1,0 +1,143 @@
+"""Worst-case response times of CAN messages: the revised schedulability analysis of Davis, Burns, Bril and
+Lukkien, "Controller Area Network (CAN) schedulability analysis: refuted, revisited and revised", Real-Time
+Systems 35 (2007), Section 3.3 (equations 3 to 9 there).
+
+Model: fixed-priority non-preemptive scheduling of frames on one bus; the lower the arbitration key
+(:func:`bus.restbus.arbitration_key`) the higher the priority; every node queues its frames by priority and
+enters its highest-priority one into arbitration (as :class:`bus.channel.Channel` does); message ``m`` is
+queued at most once per period ``T_m``, up to a queueing jitter ``J_m`` after its period starts; no errors.
+``C_m`` is its longest transmission time, the frame at worst-case stuffing with the 3-bit inter-frame space
+(:func:`bus.timing.worst_case_bits`), ``tau`` one bit time. For message ``m``:
+
+* blocking: ``B_m = max(C_k, k in lp(m))``, the longest lower-priority frame (one may have just started);
+* the level-m busy period: ``t_m = B_m + sum(ceil((t_m + J_k) / T_k) C_k, k in hp(m) and m)``, from
+  ``t_m = C_m``;
+* the instances in it: ``Q_m = ceil((t_m + J_m) / T_m)``;
+* for each instance ``q = 0 .. Q_m - 1`` the queueing delay
+  ``w_m(q) = B_m + q C_m + sum(ceil((w_m(q) + J_k + tau) / T_k) C_k, k in hp(m))``, from ``B_m + q C_m``;
+* its response time ``R_m(q) = J_m + w_m(q) - q T_m + C_m``; the bound ``R_m = max_q R_m(q)``.
+
+All of it is computed in exact rational numbers of bit times (periods given in seconds are taken as the
+nearest fraction with a denominator of at most 1e9), so a ceiling never falls on the wrong side of an integer.
+The bound is measured from the queueing of the frame to the end of its inter-frame space; the channel model
+delivers a frame ``IFS_BITS`` earlier (at the end of its EOF) plus the receiver's latency and jitter
+(:func:`delivery_bound_s`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Iterable
+
+from bus.errors import ConfigError
+from bus.timing import IFS_BITS
+
+#: A busy period longer than this many bit times is taken as unbounded (the bus is overloaded).
+MAX_BUSY_BITS = 10 ** 10
+
+
+@dataclass(frozen=True)
+class AnalysedMessage:
+    """A message of the analysis: its priority (lower key = higher priority), period, frame length in bits
+    (the inter-frame space included) and queueing jitter."""
+
+    name: str
+    key: int
+    period_s: float
+    frame_bits: int
+    jitter_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class ResponseTime:
+    """The analysis of one message; times in seconds (``math.inf`` where the busy period does not end)."""
+
+    name: str
+    period_s: float
+    frame_bits: int
+    transmission_s: float  # C_m
+    blocking_s: float  # B_m
+    interference_s: float  # of the worst instance: w_m(q) - B_m - q C_m
+    busy_period_s: float  # t_m
+    instances: int  # Q_m
+    worst_instance: int  # the q giving R_m
+    wcrt_s: float  # R_m
+
+    def as_dict(self) -> dict:
+        return {"period_s": self.period_s, "frame_bits": self.frame_bits, "transmission_s": self.transmission_s,
+                "blocking_s": self.blocking_s, "interference_s": self.interference_s,
+                "busy_period_s": self.busy_period_s, "instances": self.instances,
+                "worst_instance": self.worst_instance, "wcrt_s": self.wcrt_s}
+
+
+def _bits(seconds: float, bitrate: int) -> Fraction:
+    return Fraction(seconds).limit_denominator(10 ** 9) * bitrate
+
+
+def _ceil(x: Fraction) -> int:
+    return -((-x.numerator) // x.denominator)
+
+
+def response_times(messages: Iterable[AnalysedMessage], bitrate: int,
+                   names: Iterable[str] | None = None) -> dict[str, ResponseTime]:
+    """Worst-case response time of every message (or of the ``names`` given) on a ``bitrate`` bus.
+
+    Raises
+    ------
+    ConfigError
+        Two messages with one key (one priority), a period or length that is not positive.
+    """
+    msgs = sorted(messages, key=lambda m: m.key)
+    for a, b in zip(msgs, msgs[1:]):
+        if a.key == b.key:
+            raise ConfigError(f"messages {a.name!r} and {b.name!r} have the same identifier: CAN needs one "
+                              f"sender per identifier")
+    for m in msgs:
+        if not (m.period_s > 0 and m.frame_bits > 0 and m.jitter_s >= 0):
+            raise ConfigError(f"message {m.name!r}: period {m.period_s!r} s and length {m.frame_bits!r} bits must "
+                              f"be positive, jitter {m.jitter_s!r} s at least 0")
+    wanted = set(names) if names is not None else None
+    T = [_bits(m.period_s, bitrate) for m in msgs]
+    J = [_bits(m.jitter_s, bitrate) for m in msgs]
+    C = [m.frame_bits for m in msgs]
+    out = {}
+    for i, m in enumerate(msgs):
+        if wanted is not None and m.name not in wanted:
+            continue
+        out[m.name] = _one(i, m, T, J, C, bitrate)
+    return out
+
+
+def _one(i: int, m: AnalysedMessage, T: list, J: list, C: list, bitrate: int) -> ResponseTime:
+    s = 1.0 / bitrate
+    B = max(C[i + 1:], default=0)
+    hp = range(i)
+    t = Fraction(C[i])
+    while True:  # the level-m busy period
+        nxt = B + sum(_ceil((t + J[k]) / T[k]) * C[k] for k in range(i + 1))
+        if nxt == t or nxt > MAX_BUSY_BITS:
+            break
+        t = nxt
+    if nxt > MAX_BUSY_BITS:
+        return ResponseTime(m.name, m.period_s, C[i], C[i] * s, B * s, math.inf, math.inf, 0, 0, math.inf)
+    Q = _ceil((t + J[i]) / T[i])
+    best, best_q, best_w = None, 0, Fraction(0)
+    for q in range(Q):
+        w = Fraction(B + q * C[i])
+        while True:
+            nxt = B + q * C[i] + sum(_ceil((w + J[k] + 1) / T[k]) * C[k] for k in hp)
+            if nxt == w:
+                break
+            w = nxt
+        r = J[i] + w - q * T[i] + C[i]
+        if best is None or r > best:
+            best, best_q, best_w = r, q, w
+    return ResponseTime(m.name, m.period_s, C[i], C[i] * s, B * s, float(best_w - B - best_q * C[i]) * s,
+                        float(t) * s, Q, best_q, float(best) * s)
+
+
+def delivery_bound_s(r: ResponseTime, bitrate: int, latency_s: float, jitter_s: float) -> float:
+    """The latest the channel model delivers the message after its queueing: the end of its EOF (the bound less
+    the inter-frame space) plus the receive latency and its jitter bound."""
+    return r.wcrt_s - IFS_BITS / bitrate + latency_s + jitter_s
