@@ -137,8 +137,8 @@ class RealtimeLink:
     """
 
     polls = True  # deliveries are not known in advance: the master polls at every event
-    #: Log the frames of other senders (a restbus) the log's node receives too, as Rx frames.
-    log_foreign = False
+    #: IDs of other senders' frames (a restbus) the log's node logs as Rx frames when it receives them.
+    log_foreign: frozenset = frozenset()
 
     def __init__(self, interface: str, channel: str, bitrate: int | None = None, *,
                  expiry_s: float = 1.0, **options: Any) -> None:
@@ -263,7 +263,8 @@ class RealtimeLink:
                     continue  # error frames; our own frames echoed back
                 sent = self._match(node, (msg.arbitration_id, bytes(msg.data)))
                 if sent is None:  # not one of ours (another device on the bus, a restbus), or already expired
-                    if self.log_foreign and out is not None and self._log is not None and node == self._log_node:
+                    if (out is not None and msg.arbitration_id in self.log_foreign and self._log is not None
+                            and node == self._log_node and msg.timestamp >= self._origin):
                         self._log.on_message_received(msg)
                     continue
                 latency = msg.timestamp - sent.t

@@ -414,6 +414,7 @@ def _sender_main(plan: RestbusPlan, bus_args: tuple, origin: float, t_end: float
         sources = payloads(plan)
         heap = [(m.offset_s, i, 0) for i, m in enumerate(plan.messages)]
         heapq.heapify(heap)
+        origin = max(origin, time.time())  # the schedule starts once the bus is open (spawning takes a while)
         ready.set()
         late_max = 0.0
         while heap and not stop.is_set():
@@ -471,7 +472,8 @@ class RestbusSender:
         self._proc: Any = None
 
     def start(self, origin: float, timeout: float = 30.0) -> None:
-        """Start sending with simulated time 0 at Unix time ``origin`` (the process opens its bus first)."""
+        """Start sending with schedule time 0 at Unix time ``origin``, or when the process has opened its bus if
+        that is later."""
         self._proc = self._ctx.Process(target=_sender_main, name="cartpole-hil-restbus", daemon=True,
                                        args=(*self._args, origin, self._t_end, self._spin, self._ready, self._stop,
                                              self._counts, self._late, self._cpus))

@@ -225,3 +225,28 @@ def test_measured_latencies_within_the_bound_of_the_analysis(phase, seed, sets):
     for name, d in lat.items():
         assert d["frames"] > 0
         assert d["max_s"] <= d["bound_s"], (name, d)
+
+
+@pytest.mark.slow
+def test_realtime_restbus_over_udp_multicast_read_back_by_another_process(tmp_path):
+    """A real-time run on udp_multicast with the restbus in its own process; a separate process reads the CAN
+    log back: every restbus message of the chosen nodes is there, about duration / period times."""
+    out = tmp_path / "rt"
+    r = _cli("run", "restbus_ford", "--set", "run.mode=realtime", "--set", "bus.interface=udp_multicast",
+             "--set", "bus.port=43791", "--set", "run.duration_s=2", "--set", "restbus.nodes=['ABS_ESC', 'PSCM']",
+             "--set", "expect.stabilized=false", "--quiet", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    code = ("import can, collections, json, sys; c = collections.Counter(m.arbitration_id for m in "
+            "can.BLFReader(sys.argv[1]) if not m.is_error_frame); print(json.dumps(c))")
+    read = subprocess.run([sys.executable, "-c", code, str(out / "can.blf")], capture_output=True, text=True,
+                          timeout=60)
+    counts = {int(k): v for k, v in __import__("json").loads(read.stdout).items()}
+    plan = load_plan(FORD, nodes=["ABS_ESC", "PSCM"], exclude=["TorqueDataEngFlags"], fd_as_classic=True)
+    for m in plan.messages:
+        expected = 2.0 / m.period_s
+        assert counts.get(m.frame_id, 0) >= min(1, int(expected)) and counts.get(m.frame_id, 0) <= expected + 2, \
+            (m.name, counts.get(m.frame_id), expected)
+    fast = [m for m in plan.messages if m.period_s <= 0.02]
+    assert sum(counts[m.frame_id] for m in fast) >= 0.8 * sum(2.0 / m.period_s for m in fast)
+    metrics = __import__("json").loads((out / "metrics.json").read_text())
+    assert metrics["restbus"]["messages"] == len(plan.messages) and metrics["restbus"]["frames_sent"] > 0

@@ -297,7 +297,8 @@ def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str,
     }
     if rig.get("restbus"):  # a restbus run (bus.restbus): what it sent, and the rig's latency per message
         m["restbus"] = rig["restbus"]
-        m["latency_by_message"] = rig["latency_by_message"]
+        if "latency_by_message" in rig:  # the channel model's (a real bus times its frames itself)
+            m["latency_by_message"] = rig["latency_by_message"]
     if rig.get("can_nodes"):
         m["can_nodes"] = rig["can_nodes"]  # per node: state, TEC/REC and their maxima, time in each state
     if late.size:

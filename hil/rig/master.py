@@ -575,7 +575,7 @@ def _restbus_sender(sc: Scenario, plan: Any, link: Any) -> Any:
     from hil.rig.wiring import rig_messages
 
     ids = [can_id for _, can_id, _, _ in rig_messages(sc)]
-    link.log_foreign = True  # the CAN log shows the restbus's frames as the controller receives them
+    link.log_foreign = frozenset(m.frame_id for m in plan.messages)  # in the CAN log, as the controller receives them
     link.bus("plant").set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
     return RestbusSender(plan, bus_args(sc), t_end=sc["run.duration_s"], spin_s=sc["run.spin_s"],
                          cpus=rt.writer_cpus(rt.pick_cpu(sc["run.cpu"])) or ())
