@@ -23,6 +23,7 @@ from controller.metrics import is_stabilized, overshoot, settling_time, undersho
 from hil.errors import ConfigError, OutputError
 from hil.outputs import files
 from hil.outputs.recorder import RunBuffers, write_metrics, write_rerun, write_trace
+from hil.realtime import rt
 from hil.realtime.writer import LogWriterProcess
 from hil.rig.scenario import Scenario
 
@@ -269,7 +270,6 @@ def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str,
     n = t.size
     err = a["phi_dot_hat"] - a["phi_dot"] if sc["controller.observer"] != "none" else np.zeros(n)
     lat = np.asarray(rig["latencies"], dtype=float)
-    late = np.asarray(rig["lateness"], dtype=float)
     sim = float(rig["sim_time_s"])
     m: dict[str, Any] = {
         **response_metrics(t, a["x"], phi, interrupted),
@@ -288,7 +288,8 @@ def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str,
         "sim_time_s": sim,
         "wall_time_s": float(wall_time_s),
         "real_time_factor": float(sim / wall_time_s) if wall_time_s > 0 else None,
-        "deadline_misses": int(np.sum(late > 0.5e-3)),
+        # real time: the lateness keys, null when no tick ran; lockstep has no deadlines, so no lateness keys
+        **(rt.lateness_metrics(rig["lateness"]) if sc["run.mode"] == "realtime" else {"deadline_misses": 0}),
         "watchdog_trips": int(rig["watchdog_trips"]),
         "encoder_saturations": int(rig["encoder_saturations"]),
         "controller_ticks": int(n),
@@ -301,11 +302,6 @@ def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str,
             m["latency_by_message"] = rig["latency_by_message"]
     if rig.get("can_nodes"):
         m["can_nodes"] = rig["can_nodes"]  # per node: state, TEC/REC and their maxima, time in each state
-    if late.size:
-        m["lateness_p50_s"] = float(np.percentile(late, 50))
-        m["lateness_p99_s"] = float(np.percentile(late, 99))
-        m["lateness_max_s"] = float(late.max())
-        m["late_fraction_0p5ms"] = float(np.mean(late > 0.5e-3))
     return m
 
 

@@ -1,5 +1,6 @@
 """The real-time section of a loop: no garbage collector, a short GIL switch interval, a pinned CPU and
-SCHED_FIFO where the system permits them (and a report of what it refused).
+SCHED_FIFO where the system permits them (and a report of what it refused); the pacing of a loop to the wall
+clock and its timing figures (lateness, deadline misses), the same for `run` and the two nodes.
 
 The cyclic garbage collector pauses for milliseconds over the imported libraries' objects: it is frozen and
 disabled (the loop's own garbage is freed by reference counting). Another thread holding the GIL when the loop
@@ -13,9 +14,63 @@ import gc
 import os
 import struct
 import sys
-from typing import Any, Iterator
+import time
+from typing import Any, Iterator, Sequence
+
+import numpy as np
 
 SWITCH_INTERVAL_S = 5e-5
+LATE_S = 0.5e-3  # a tick later than this is a deadline miss (metrics.json: deadline_misses, late_fraction_0p5ms)
+
+
+def wait_until(deadline: float, spin_s: float) -> bool:
+    """Sleep until ``spin_s`` before ``deadline`` (a ``time.perf_counter()`` time), then spin: time.sleep alone
+    wakes up to milliseconds late. Returns False (nothing came first; a loop that also listens to a bus waits
+    with bus.canbus.recv_until instead)."""
+    remaining = deadline - time.perf_counter()
+    if remaining > spin_s:
+        time.sleep(remaining - spin_s)
+    while time.perf_counter() < deadline:
+        pass
+    return False
+
+
+def percentiles(name: str, values: Sequence[float]) -> dict[str, float | None]:
+    """``{name}_p50_s``, ``{name}_p99_s`` and ``{name}_max_s`` of ``values`` (s); null (None) when empty."""
+    v = np.asarray(values, dtype=float)
+    if not v.size:
+        return {f"{name}_p50_s": None, f"{name}_p99_s": None, f"{name}_max_s": None}
+    return {f"{name}_p50_s": float(np.percentile(v, 50)), f"{name}_p99_s": float(np.percentile(v, 99)),
+            f"{name}_max_s": float(v.max())}
+
+
+def lateness_metrics(lateness: Sequence[float]) -> dict[str, Any]:
+    """The metrics.json keys of a paced loop's lateness (wall clock minus schedule time at each tick, s):
+    ``deadline_misses`` (ticks later than LATE_S), ``late_fraction_0p5ms`` (their share) and the lateness
+    percentiles. Every key is written: with no tick, 0 misses and null for the others."""
+    late = np.asarray(lateness, dtype=float)
+    return {
+        "deadline_misses": int(np.sum(late > LATE_S)),
+        "late_fraction_0p5ms": float(np.mean(late > LATE_S)) if late.size else None,
+        **percentiles("lateness", late),
+    }
+
+
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """No cyclic garbage collection in the body: a full collection over the imported libraries' objects takes
+    milliseconds (a deadline miss in real time); the loop's own garbage is freed by reference counting. The
+    objects alive are frozen (no gc.collect() first: a full collection takes a fraction of a second, stalling
+    other threads). Restored on exit."""
+    was_enabled = gc.isenabled()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
 
 
 def pick_cpu(setting: int, side: str = "run") -> int | None:
@@ -32,8 +87,8 @@ def pick_cpu(setting: int, side: str = "run") -> int | None:
 
 
 def writer_cpus(loop_cpu: int | None) -> set[int] | None:
-    """The CPUs of a writer process beside a loop on ``loop_cpu`` (hil.realtime.writer): the others (None, anywhere, on a
-    single-CPU machine or where affinity is not supported)."""
+    """The CPUs of a writer process beside a loop on ``loop_cpu`` (hil.realtime.writer): the others (None,
+    anywhere, on a single-CPU machine or where affinity is not supported)."""
     if not hasattr(os, "sched_getaffinity"):
         return None
     others = set(os.sched_getaffinity(0)) - {loop_cpu}
@@ -90,9 +145,16 @@ def realtime_section(cpu: int | None, priority: int, idle_latency_us: int = -1) 
     (Linux); the CAN log's writer process (hil.realtime.writer) keeps normal scheduling on the other CPUs.
     """
     report: dict[str, Any] = {"gc": "frozen and disabled", "switch_interval_s": SWITCH_INTERVAL_S}
-    gc_was_enabled = gc.isenabled()
-    gc.freeze()  # no gc.collect() first: a full collection takes a fraction of a second, stalling other threads
-    gc.disable()
+    with collector_paused(), _scheduled(cpu, priority, report):
+        with idle_latency(idle_latency_us) as latency:
+            report.update(latency)
+            yield report
+
+
+@contextlib.contextmanager
+def _scheduled(cpu: int | None, priority: int, report: dict[str, Any]) -> Iterator[None]:
+    """The switch interval, the affinity and the scheduling policy of :func:`realtime_section` (filling
+    ``report``), and the steal time over the body."""
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     old_affinity = old_policy = None
@@ -118,9 +180,7 @@ def realtime_section(cpu: int | None, priority: int, idle_latency_us: int = -1) 
         report["scheduler"] = "normal"
     steal0 = cpu_steal_s(report.get("cpu"))
     try:
-        with idle_latency(idle_latency_us) as latency:
-            report.update(latency)
-            yield report
+        yield
     finally:
         steal1 = cpu_steal_s(report.get("cpu"))
         if steal0 is not None and steal1 is not None:  # of the loop's CPU (all CPUs when not pinned)
@@ -132,9 +192,6 @@ def realtime_section(cpu: int | None, priority: int, idle_latency_us: int = -1) 
             with contextlib.suppress(OSError):
                 os.sched_setaffinity(0, old_affinity)
         sys.setswitchinterval(old_switch)
-        gc.unfreeze()
-        if gc_was_enabled:
-            gc.enable()
 
 
 def refusals(report: dict[str, Any]) -> list[str]:

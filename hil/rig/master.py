@@ -10,7 +10,6 @@ controller.
 from __future__ import annotations
 
 import contextlib
-import gc
 import math
 import time
 from dataclasses import dataclass, field
@@ -191,7 +190,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     wall0 = time.perf_counter()
     try:
         if not interrupted:
-            with _collector_paused(), _realtime_section(scenario) as rt_report:
+            with _loop_section(scenario) as rt_report:
                 loop.run(rt_report)
     except KeyboardInterrupt:  # SIGINT, SIGTERM or SIGHUP (hil.rig.signals): finish the files
         interrupted = True
@@ -302,164 +301,71 @@ class _Loop:
         """The loop; in real time, paced by a :class:`hil.realtime.health.Pacer` for the scheduling ``report``
         granted (hil.realtime.rt), the kernel's counters read around it."""
         if self.rig.scenario["run.mode"] != "realtime":
-            self._run_lockstep()
+            self._run()
             return
         self.pacer = health.pacer_for(self.rig.scenario["run.spin_s"], report or {})
         cpu = (report or {}).get("cpu")
         before = health.Counters.read(cpu)
         try:
-            self._run_realtime()
+            self._run()
         finally:
             self.pacer.finish()
             self.health_deltas = health.counter_deltas(before, health.Counters.read(cpu))
 
-    def _run_realtime(self) -> None:
+    def _run(self) -> None:
+        """Run the schedule to ``run.duration_s``.
+
+        The next delivery time is asked of the channel only after a send or a delivery (nothing else changes
+        it), telling it when the next frame will be sent (the channel then plans each bus attempt once). On a
+        real bus (``link.polls``) deliveries are not known in advance: the link is polled at every event, and a
+        frame received while the loop waits for its next event becomes the next event, at its reception time.
+        """
         from bus.channel import data_frame
         from hil.rig.disturbance import white_noise_samples
 
         rig, sc, buf = self.rig, self.rig.scenario, self.buffers
         plant, io, fw, link = rig.plant, rig.io, rig.firmware, rig.link
-        t_end = sc["run.duration_s"]
-        ts, tc = sc["sensor.period_s"], sc["controller.period_s"]
-        phase = sc["controller.phase"] * tc
-        realtime = sc["run.mode"] == "realtime"
-        spin_s = sc["run.spin_s"]
-        wait_until, recv_until = self.pacer.wait_until, self.pacer.recv_until
-        if sc["disturbance.kind"] == "white":
-            d_step = sc["disturbance.sample_s"]
-            d_samples = white_noise_samples(sc["disturbance.power"], d_step, t_end, sc["run.seed"]).tolist()
-        else:
-            d_step, d_samples = INF, [0.0]
-        enc_id, force_id = io.encoder_id, io.force_id
-        row = buf.rows.append  # one tuple per tick in recorder.ROW_COLUMNS order
-        f_t, f_lat = buf.frame_t, buf.frame_latency
-        in_t, in_u, in_d = buf.input_t, buf.input_u, buf.input_d
-        channel = link.channel
-        next_delivery = link.next_event_time
+        paced = sc["run.mode"] == "realtime"
         polls = link.polls
-        has_stop = sc["plant.track_limit"] > 0.0
-        lateness, actuation = self.lateness, self.actuation
-        bar = _progress_bar(t_end) if self.progress else None
-
-        k_s = k_c = k_d = 0
-        t_sensor, t_ctrl = 0.0, phase
-        t_dist = 0.0 if d_samples else INF
-        d = d_set = u = 0.0
-        plant.set_inputs(0.0, 0.0)
-        in_t.append(0.0); in_u.append(0.0); in_d.append(0.0)
-        wall0 = time.perf_counter()
-        if realtime:
-            origin = time.time()  # real-time logs carry wall-clock timestamps, the run starting at the origin
-            if polls:
-                link.set_origin(origin)  # frames received on a real bus become events at their own timestamps
-            if self.log is not None:  # the channel model stamps simulation time, shifted to the origin; a real bus
-                self.log.start(origin, shift=not polls)  # stamps its own Unix times
-        next_bar = 0.0
-        while True:
-            t_quiet = t_sensor if t_sensor < t_ctrl else t_ctrl  # frames are sent at sensor and controller ticks only
-            t_deliver = next_delivery(t_quiet if t_quiet < t_end else t_end)
-            t_watch = io.trip_at
-            t = min(t_sensor, t_ctrl, t_deliver, t_watch, t_dist)
-            if t > t_end + 1e-12:
-                break
-            if realtime:
-                if not polls:
-                    wait_until(wall0 + t)
-                elif link.wait_until(wall0 + t, spin_s, recv=recv_until):
-                    continue  # a frame came first: it is the next event, at its reception time
-            rig.now = t
-            self.sim_time = t
-            if polls or t_deliver <= t:
-                for dl in link.advance(t):
-                    self.delivered += 1
-                    f_t.append(t)
-                    f_lat.append(dl.latency)
-                    msg = dl.msg  # as the receiving node's python-can bus handed it over
-                    if dl.receiver == "plant":
-                        if msg.arbitration_id == force_id:
-                            if t > plant.time:
-                                plant.do_step(t - plant.time)
-                            io.on_force_frame(msg.data, t)
-                            if realtime:
-                                actuation.append(time.time() - msg.timestamp if polls
-                                                 else time.perf_counter() - (wall0 + t))
-                    else:
-                        fw.receive(msg.arbitration_id, msg.data, t)
-            if t_watch <= t:
-                io.check_watchdog(t)
-            if t_dist <= t:
-                d = d_samples[k_d] if k_d < len(d_samples) else 0.0
-                k_d += 1
-                t_dist = k_d * d_step if k_d < len(d_samples) else INF
-            if io.u_applied != u or d != d_set:
-                if t > plant.time:
-                    plant.do_step(t - plant.time)
-                u, d_set = io.u_applied, d
-                plant.set_inputs(u, d)
-                in_t.append(t); in_u.append(u); in_d.append(d)
-            if t_sensor <= t or t_ctrl <= t:
-                if t > plant.time:
-                    plant.do_step(t - plant.time)
-            if t_sensor <= t:
-                x, _, phi, _ = plant.read()
-                data = io.sample(x, phi, plant.at_stop if has_stop else False)
-                link.send("plant", t, data_frame(enc_id, data, t))
-                self.sent += 1
-                k_s += 1
-                t_sensor = k_s * ts
-            if t_ctrl <= t:
-                if realtime:
-                    lateness.append(time.perf_counter() - (wall0 + t))
-                for can_id, data in fw.tick(t):
-                    link.send("controller", t, data_frame(can_id, data, t))
-                    self.sent += 1
-                x, x_dot, phi, phi_dot = plant.read()
-                row((t, x, x_dot, phi, phi_dot, fw.phi_meas, fw.phi_dot_hat, fw.u_cmd, io.u_applied,
-                     fw.x_meas, fw.x_dot_hat, d, fw.state, self.sent, self.delivered, channel.frames_dropped,
-                     fw.frames_rejected + io.frames_rejected))
-                k_c += 1
-                t_ctrl = phase + k_c * tc
-                if bar is not None and t >= next_bar:
-                    bar.update(t - bar.n)
-                    next_bar = t + 0.01 * t_end
-        if bar is not None:
-            bar.update(max(0.0, t_end - bar.n))
-            bar.close()
-
-
-    def _run_lockstep(self) -> None:
-        """The loop of :meth:`run` for lockstep runs: the same events in the same order and the same float
-        operations (byte-identical traces), with the counters in local variables and the next delivery time
-        asked of the channel only after a send or a delivery (nothing else changes it), telling it when the
-        next frame will be sent (the channel then plans each bus attempt once)."""
-        from bus.channel import data_frame
-        from hil.rig.disturbance import white_noise_samples
-
-        rig, sc, buf = self.rig, self.rig.scenario, self.buffers
-        plant, io, fw, link = rig.plant, rig.io, rig.firmware, rig.link
-        t_end = sc["run.duration_s"] + 1e-12
         t_stop = sc["run.duration_s"]  # frames are sent at sensor and controller ticks only, none after this
+        t_end = t_stop + 1e-12
         ts, tc = sc["sensor.period_s"], sc["controller.period_s"]
         phase = sc["controller.phase"] * tc
+        spin_s = sc["run.spin_s"]
         if sc["disturbance.kind"] == "white":
             d_step = sc["disturbance.sample_s"]
-            d_samples = white_noise_samples(sc["disturbance.power"], d_step, sc["run.duration_s"],
-                                            sc["run.seed"]).tolist()
+            d_samples = white_noise_samples(sc["disturbance.power"], d_step, t_stop, sc["run.seed"]).tolist()
         else:
             d_step, d_samples = INF, [0.0]
         n_d = len(d_samples)
         enc_id, force_id = io.encoder_id, io.force_id
-        row = buf.flat.extend  # one tuple per tick in recorder.ROW_COLUMNS order, stored as doubles
+        # one tuple per tick in recorder.ROW_COLUMNS order: in lockstep stored as doubles, in real time to the
+        # buffers (streamed to the writer process when the run streams)
+        row = buf.rows.append if paced else buf.flat.extend
         f_t, f_lat = buf.frame_t, buf.frame_latency
         in_t, in_u, in_d = buf.input_t, buf.input_u, buf.input_d
         channel = link.channel
-        # a lockstep link's send and next_event_time are its channel's (LockstepLink): called without the hop
-        next_delivery, advance, submit = channel.next_event_time, link.advance, channel.submit
+        advance = link.advance
+        pacer = self.pacer
+        if polls:
+            next_delivery = link.next_event_time
+            recv_until = pacer.recv_until if pacer is not None else None
+
+            def wait(deadline: float, spin_s: float) -> bool:  # True when a frame came first
+                return link.wait_until(deadline, spin_s, recv=recv_until)
+
+            def submit(t: float, msg: Any, node: str) -> None:
+                link.send(node, t, msg)
+        else:  # the channel model (LockstepLink): its channel called without the link's hop
+            next_delivery, submit = channel.next_event_time, channel.submit
+            wait = pacer.wait_until if pacer is not None else rt.wait_until
         do_step, read, set_inputs = plant.do_step, plant.read, plant.set_inputs
         sample, on_force, fw_receive, fw_tick = io.sample, io.on_force_frame, fw.receive, fw.tick
+        perf, unix = time.perf_counter, time.time
+        lateness, actuation = self.lateness, self.actuation
         has_stop = sc["plant.track_limit"] > 0.0
-        bar = _progress_bar(sc["run.duration_s"]) if self.progress else None
-        bar_step = 0.01 * sc["run.duration_s"]
+        bar = _progress_bar(t_stop) if self.progress else None
+        bar_step = 0.01 * t_stop
 
         k_s = k_c = k_d = 0
         sent = delivered = 0
@@ -469,7 +375,14 @@ class _Loop:
         set_inputs(0.0, 0.0)
         in_t.append(0.0); in_u.append(0.0); in_d.append(0.0)
         next_bar = 0.0
-        t = 0.0
+        wall0 = 0.0
+        if paced:
+            wall0 = perf()
+            origin = unix()  # real-time logs carry wall-clock timestamps, the run starting at the origin
+            if polls:
+                link.set_origin(origin)  # frames received on a real bus become events at their own timestamps
+            if self.log is not None:  # the channel model stamps simulation time, shifted to the origin; a real bus
+                self.log.start(origin, shift=not polls)  # stamps its own Unix times
         t_deliver = next_delivery(0.0)
         t_quiet = t_sensor if t_sensor < t_ctrl else t_ctrl
         promise = t_quiet if t_quiet < t_stop else t_stop  # no frame is sent before this (the next tick, or none)
@@ -485,8 +398,11 @@ class _Loop:
                     t = t_dist
                 if t > t_end:
                     break
+                if paced and wait(wall0 + t, spin_s):
+                    t_deliver = next_delivery(promise)  # a frame came first: it is the next event
+                    continue
                 rig.now = t
-                if t_deliver <= t:
+                if t_deliver <= t or polls:
                     for dl in advance(t):
                         delivered += 1
                         f_t.append(t)
@@ -497,6 +413,8 @@ class _Loop:
                                 if t > plant.time:
                                     do_step(t - plant.time)
                                 on_force(msg.data, t)
+                                if paced:
+                                    actuation.append(unix() - msg.timestamp if polls else perf() - (wall0 + t))
                         else:
                             fw_receive(msg.arbitration_id, msg.data, t)
                     t_deliver = next_delivery(promise)
@@ -525,6 +443,8 @@ class _Loop:
                     promise = t_quiet if t_quiet < t_stop else t_stop
                     t_deliver = next_delivery(promise)
                 if t_ctrl <= t:
+                    if paced:
+                        lateness.append(perf() - (wall0 + t))
                     for can_id, data in fw_tick(t):
                         submit(t, data_frame(can_id, data, t), "controller")
                         sent += 1
@@ -544,7 +464,7 @@ class _Loop:
             self.sent, self.delivered = sent, delivered
             self.sim_time = rig.now
         if bar is not None:
-            bar.update(max(0.0, sc["run.duration_s"] - bar.n))
+            bar.update(max(0.0, t_stop - bar.n))
             bar.close()
 
 
@@ -581,37 +501,25 @@ def _restbus_sender(sc: Scenario, plan: Any, link: Any) -> Any:
                          cpus=rt.writer_cpus(rt.pick_cpu(sc["run.cpu"])) or ())
 
 
-def _realtime_section(sc: Scenario) -> Any:
-    """Real time: CPU affinity, SCHED_FIFO and a short switch interval for the loop (hil.realtime.rt)."""
-    if sc["run.mode"] != "realtime":
-        return contextlib.nullcontext({})
-    return rt.realtime_section(rt.pick_cpu(sc["run.cpu"]), sc["run.rt_priority"], sc["run.idle_latency_us"])
+@contextlib.contextmanager
+def _loop_section(sc: Scenario) -> Iterator[dict[str, Any]]:
+    """Around the loop: in real time the real-time section (CPU affinity, SCHED_FIFO, a short switch interval,
+    no garbage collector: hil.realtime.rt), yielding its report; in lockstep only the garbage collector paused."""
+    if sc["run.mode"] == "realtime":
+        with rt.realtime_section(rt.pick_cpu(sc["run.cpu"]), sc["run.rt_priority"],
+                                 sc["run.idle_latency_us"]) as report:
+            yield report
+    else:
+        with rt.collector_paused():
+            yield {}
 
 
 def _realtime_metrics(actuation: list[float], report: dict[str, Any], log: Any) -> dict[str, Any]:
     """metrics.json keys of a real-time run: actuation delay, the scheduling used, CAN log frames lost."""
-    a = np.asarray(actuation, dtype=float)
-    pct = {"actuation_delay_p50_s": float(np.percentile(a, 50)), "actuation_delay_p99_s": float(np.percentile(a, 99)),
-           "actuation_delay_max_s": float(a.max())} if a.size else {
-        "actuation_delay_p50_s": None, "actuation_delay_p99_s": None, "actuation_delay_max_s": None}
+    pct = rt.percentiles("actuation_delay", actuation)
     if log is not None:
         report = {**report, "writer": log.setup}
     return {**pct, "realtime_setup": report, "log_overflows": log.overflows if log is not None else 0}
-
-
-@contextlib.contextmanager
-def _collector_paused() -> Iterator[None]:
-    """No cyclic garbage collection during the loop: a full collection over the imported libraries' objects
-    takes milliseconds (a deadline miss in real time); the loop's own garbage is freed by reference counting."""
-    was_enabled = gc.isenabled()
-    gc.freeze()
-    gc.disable()
-    try:
-        yield
-    finally:
-        gc.unfreeze()
-        if was_enabled:
-            gc.enable()
 
 
 def _progress_bar(total: float) -> Any:
