@@ -44,7 +44,6 @@ from plant_fmu.build import build_fmu
 from plant_fmu.wrapper import FmuPlant
 
 NAN = math.nan
-LATE_S = 0.5e-3  # a tick later than this is a deadline miss
 
 
 @dataclass
@@ -195,7 +194,7 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         "watchdog_trips": io.watchdog_trips,
         "encoder_saturations": io.encoder_saturations,
         "log_overflows": overflows,
-        **_percentiles("actuation_delay", loop.actuation if loop else []),
+        **rt.percentiles("actuation_delay", loop.actuation if loop else []),
     })
     m.update(_timing(node, wall, report))
     inputs = {"t": np.asarray(loop.in_t if loop else []), "u": np.asarray(loop.in_u if loop else [])}
@@ -228,69 +227,149 @@ def _plant_hold(node: _Node, io: Any, plant: Any) -> float:
         k += 1
 
 
-class _PlantLoop:
-    """The plant's real-time loop from the start (schedule time 0 = ``started``, a Unix time)."""
+class _NodeLoop:
+    """A node's real-time loop: it blocks in the driver until its next tick or the next frame
+    (bus.canbus.recv_until, as `run` does on a real bus), hands each frame to :meth:`frame` when it arrives
+    and, at each tick, counts the tick's lateness (wall clock minus schedule time; hil.realtime.rt turns it
+    into metrics) and calls :meth:`tick`.
 
-    def __init__(self, node: _Node, io: Any, plant: Any, started: float) -> None:
-        self.node, self.io, self.plant, self.started = node, io, plant, started
-        self.actuation: list[float] = []
-        self.in_t: list[float] = [0.0]
-        self.in_u: list[float] = [io.u_applied]
+    Ticks are at ``t0 + k * period`` in node time, node time ``t`` falling at ``perf_counter() == p_start + t``.
+    """
+
+    def __init__(self, node: _Node, period: float, t0: float, p_start: float) -> None:
+        self.node, self.period, self.t0, self.p_start = node, period, t0, p_start
+
+    def frame(self, msg: can.Message) -> None:
+        """A valid frame from the other side (stamped with its reception time, logged)."""
+        raise NotImplementedError
+
+    def done(self, t: float) -> bool:
+        """True when the run is over at the tick due at ``t`` (that tick is not run)."""
+        raise NotImplementedError
+
+    def tick(self, t: float) -> bool:
+        """The tick due at ``t``; True when its lateness counts (a tick of the run)."""
+        raise NotImplementedError
 
     def run(self) -> bool:
         """The loop; True when stopped before the end."""
-        node, io, plant, sc = self.node, self.io, self.plant, self.node.sc
-        bus, row, lateness, actuation = node.bus, node.rows.append, node.lateness, self.actuation
-        in_t, in_u = self.in_t, self.in_u
-        period, spin, end = sc["sensor.period_s"], sc["run.spin_s"], sc["run.duration_s"]
-        has_stop = sc["plant.track_limit"] > 0.0
-        enc_id, force_id = io.encoder_id, io.force_id
-        disturbance = _disturbance(sc, end)
-        started = self.started
-        p_start = node.perf0 + (started - node.epoch0)  # perf_counter() time of schedule time 0
-        u, d = io.u_applied, 0.0
-        plant.set_inputs(u, d)
-        perf, now = time.perf_counter, time.time
+        node = self.node
+        bus, spin, lateness = node.bus, node.sc["run.spin_s"], node.lateness
+        period, t0, p_start = self.period, self.t0, self.p_start
+        received, frame, done, tick, stopped = node.received_frame, self.frame, self.done, self.tick, node.stopped
+        perf = time.perf_counter
         k = 0
         while True:
-            t = k * period
+            t = t0 + k * period
             msg = recv_until(bus, p_start + t, spin)
             if msg is not None:  # a frame before the tick: it acts now, at its reception time
-                if node.received_frame(msg) and msg.arbitration_id == force_id:
-                    node.received += 1
-                    t_rx = msg.timestamp - started
-                    if t_rx > plant.time:
-                        plant.do_step(t_rx - plant.time)
-                    io.on_force_frame(bytes(msg.data), plant.time)
-                    if io.u_applied != u:
-                        u = io.u_applied
-                        plant.set_inputs(u, d)
-                        in_t.append(plant.time)
-                        in_u.append(u)
-                    actuation.append(now() - msg.timestamp)
+                if received(msg):
+                    frame(msg)
                 continue
-            if t > end + 1e-12:
+            if done(t):
                 return False
-            if node.stopped():
+            if stopped():
                 return True
-            lateness.append(perf() - (p_start + t))
-            if io.trip_at <= t:  # the motor driver's watchdog, at its own time
-                if io.trip_at > plant.time:
-                    plant.do_step(io.trip_at - plant.time)
-                io.check_watchdog(io.trip_at)
-            d_new = disturbance(t)
-            if t > plant.time:
-                plant.do_step(t - plant.time)
-            if io.u_applied != u or d_new != d:
-                u, d = io.u_applied, d_new
-                plant.set_inputs(u, d)
-                in_t.append(t)
-                in_u.append(u)
-            x, x_dot, phi, phi_dot = plant.read()
-            node.send(enc_id, io.sample(x, phi, plant.at_stop if has_stop else False))
-            row((t, x, x_dot, phi, phi_dot, NAN, NAN, io.u_cmd, u, NAN, NAN, d, NAN,
-                 node.sent, node.received, 0, io.frames_rejected))
+            late = perf() - (p_start + t)
+            if tick(t):
+                lateness.append(late)
             k += 1
+
+
+class _PlantLoop(_NodeLoop):
+    """The plant's real-time loop from the start (schedule time 0 = ``started``, a Unix time): a ForceCommand
+    acts at its reception time; each sensor tick steps the FMU, applies the watchdog and the disturbance and
+    sends EncoderAngle."""
+
+    def __init__(self, node: _Node, io: Any, plant: Any, started: float) -> None:
+        sc = node.sc
+        super().__init__(node, sc["sensor.period_s"], 0.0, node.perf0 + (started - node.epoch0))
+        self.io, self.plant, self.started = io, plant, started
+        self.actuation: list[float] = []
+        self.in_t: list[float] = [0.0]
+        self.in_u: list[float] = [io.u_applied]
+        self.end = sc["run.duration_s"] + 1e-12
+        self.has_stop = sc["plant.track_limit"] > 0.0
+        self.disturbance = _disturbance(sc, sc["run.duration_s"])
+        self.u, self.d = io.u_applied, 0.0
+        plant.set_inputs(self.u, self.d)
+
+    def frame(self, msg: can.Message) -> None:
+        io, plant = self.io, self.plant
+        if msg.arbitration_id != io.force_id:
+            return
+        self.node.received += 1
+        t_rx = msg.timestamp - self.started
+        if t_rx > plant.time:
+            plant.do_step(t_rx - plant.time)
+        io.on_force_frame(bytes(msg.data), plant.time)
+        if io.u_applied != self.u:
+            self.u = io.u_applied
+            plant.set_inputs(self.u, self.d)
+            self.in_t.append(plant.time)
+            self.in_u.append(self.u)
+        self.actuation.append(time.time() - msg.timestamp)
+
+    def done(self, t: float) -> bool:
+        return t > self.end
+
+    def tick(self, t: float) -> bool:
+        node, io, plant = self.node, self.io, self.plant
+        if io.trip_at <= t:  # the motor driver's watchdog, at its own time
+            if io.trip_at > plant.time:
+                plant.do_step(io.trip_at - plant.time)
+            io.check_watchdog(io.trip_at)
+        d_new = self.disturbance(t)
+        if t > plant.time:
+            plant.do_step(t - plant.time)
+        if io.u_applied != self.u or d_new != self.d:
+            self.u, self.d = io.u_applied, d_new
+            plant.set_inputs(self.u, self.d)
+            self.in_t.append(t)
+            self.in_u.append(self.u)
+        x, x_dot, phi, phi_dot = plant.read()
+        node.send(io.encoder_id, io.sample(x, phi, plant.at_stop if self.has_stop else False))
+        node.rows.append((t, x, x_dot, phi, phi_dot, NAN, NAN, io.u_cmd, self.u, NAN, NAN, self.d, NAN,
+                          node.sent, node.received, 0, io.frames_rejected))
+        return True
+
+
+class _ControllerLoop(_NodeLoop):
+    """The controller's real-time loop: the firmware takes each EncoderAngle frame at its reception time (its
+    RX interrupt) and ticks at ``controller.phase + k`` periods of node time (0 = the node's clock start); the
+    run (``run.duration_s``, ``started`` its node time) starts with the first valid frame."""
+
+    def __init__(self, node: _Node, fw: Any, enc_id: int) -> None:
+        sc = node.sc
+        period = sc["controller.period_s"]
+        super().__init__(node, period, sc["controller.phase"] * period, node.perf0)
+        self.fw, self.enc_id = fw, enc_id
+        self.end, self.wait_s = sc["run.duration_s"] + 1e-12, sc["run.wait_s"]
+        self.started: float | None = None
+
+    def frame(self, msg: can.Message) -> None:
+        if msg.arbitration_id != self.enc_id:
+            return
+        node, fw = self.node, self.fw
+        node.received += 1
+        fw.receive(self.enc_id, bytes(msg.data), msg.timestamp - node.epoch0)
+        if self.started is None and fw.frames_ok:
+            self.started = msg.timestamp - node.epoch0
+
+    def done(self, t: float) -> bool:
+        return self.started is not None and t - self.started > self.end
+
+    def tick(self, t: float) -> bool:
+        node, fw, started = self.node, self.fw, self.started
+        if started is None and t > self.wait_s:
+            node.give_up("EncoderAngle frame")
+        for can_id, data in fw.tick(t):
+            node.send(can_id, data)
+        if started is None:
+            return False
+        node.rows.append((t - started, NAN, NAN, NAN, NAN, fw.phi_meas, fw.phi_dot_hat, fw.u_cmd, NAN, fw.x_meas,
+                          fw.x_dot_hat, NAN, fw.state, node.sent, node.received, 0, fw.frames_rejected))
+        return True
 
 
 def _disturbance(sc: Scenario, duration_s: float) -> Callable[[float], float]:
@@ -320,47 +399,19 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
     enc_id = layout.encoder_id
     node = _Node("controller", sc, bus, out_dir, stop, {layout.force_id, layout.status_id})
     fw = make_firmware(sc, lambda: time.perf_counter() - node.perf0)
-    period, spin = sc["controller.period_s"], sc["run.spin_s"]
-    phase, end, wait_s = sc["controller.phase"] * period, sc["run.duration_s"], sc["run.wait_s"]
-    row, lateness = node.rows.append, node.lateness
     wall0 = time.perf_counter()
-    started: float | None = None
-    interrupted = False
+    loop: _ControllerLoop | None = None
     report: dict[str, Any] = {}
     try:
         with rt.realtime_section(node.cpu, sc["run.rt_priority"], sc["run.idle_latency_us"]) as report:
             node.start_clock()
-            k = 0
-            perf = time.perf_counter
-            while True:
-                t = phase + k * period  # node time
-                msg = recv_until(bus, node.perf0 + t, spin)
-                if msg is not None:  # the RX interrupt: the firmware takes the frame at its reception time
-                    if node.received_frame(msg) and msg.arbitration_id == enc_id:
-                        node.received += 1
-                        fw.receive(enc_id, bytes(msg.data), msg.timestamp - node.epoch0)
-                        if started is None and fw.frames_ok:
-                            started = msg.timestamp - node.epoch0
-                    continue
-                if node.stopped():
-                    interrupted = True
-                    break
-                if started is None and t > wait_s:
-                    node.give_up("EncoderAngle frame")
-                if started is not None and t - started > end + 1e-12:
-                    break
-                late = perf() - (node.perf0 + t)
-                for can_id, data in fw.tick(t):
-                    node.send(can_id, data)
-                if started is not None:
-                    lateness.append(late)
-                    row((t - started, NAN, NAN, NAN, NAN, fw.phi_meas, fw.phi_dot_hat, fw.u_cmd, NAN, fw.x_meas,
-                         fw.x_dot_hat, NAN, fw.state, node.sent, node.received, 0, fw.frames_rejected))
-                k += 1
+            loop = _ControllerLoop(node, fw, enc_id)
+            interrupted = loop.run()
     except KeyboardInterrupt:
         interrupted = True
     finally:
         overflows = node.close_log()
+    started = loop.started if loop is not None else None
     wall = time.perf_counter() - wall0
     arrays = _arrays(node.rows)
     # what the firmware saw: the measured angle and cart position
@@ -402,24 +453,13 @@ def _response_metrics(t: np.ndarray, x: np.ndarray, phi: np.ndarray, interrupted
     return {**outputs.response_metrics(t, x, phi, interrupted), "ticks": int(t.size)}
 
 
-def _percentiles(name: str, values: list[float]) -> dict[str, float | None]:
-    v = np.asarray(values, dtype=float)
-    if not v.size:
-        return {f"{name}_p50_s": None, f"{name}_p99_s": None, f"{name}_max_s": None}
-    return {f"{name}_p50_s": float(np.percentile(v, 50)), f"{name}_p99_s": float(np.percentile(v, 99)),
-            f"{name}_max_s": float(v.max())}
-
-
 def _timing(node: _Node, wall: float, report: dict[str, Any]) -> dict[str, Any]:
-    late = np.asarray(node.lateness, dtype=float)
     sim = float(len(node.rows)) * (node.sc["sensor.period_s"] if node.side == "plant"
                                    else node.sc["controller.period_s"])
     return {
         "sim_time_s": sim,
         "wall_time_s": wall,
         "real_time_factor": sim / wall if wall > 0 else None,
-        "deadline_misses": int(np.sum(late > LATE_S)),
-        "late_fraction_0p5ms": float(np.mean(late > LATE_S)) if late.size else None,
-        **_percentiles("lateness", node.lateness),
+        **rt.lateness_metrics(node.lateness),
         "realtime_setup": {**report, "writer": node.log.setup} if node.log is not None else report,
     }
