@@ -276,6 +276,8 @@ def test_controller_side_is_not_stabilized_when_the_frames_stop(tmp_path, fine_s
             can.Bus(interface="virtual", channel=channel) as ctrl_bus:
         def plant() -> None:  # an upright, still pendulum for 1 s, then the plant is gone
             tx = EncoderTx(layout)
+            # from the node's first frame (its loop runs: it listens); frames before would be dropped unheard
+            assert plant_bus.recv(timeout=30) is not None
             t0 = time.perf_counter()
             while time.perf_counter() - t0 < 1.0:
                 plant_bus.send(can.Message(arbitration_id=layout.encoder_id, data=tx.pack(0.0, 0.0),
