@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         jobs = {
             "sim": lambda: fmpy.simulate_fmu(fmu, fmi_type="CoSimulation", stop_time=10.0, output_interval=1e-3,
                                              start_values=start),
-            "rec": lambda: run_scenario(sc, Path(tmp) / "rec"),
+            "rec": lambda: run_scenario(sc, Path(tempfile.mkdtemp(dir=tmp))),  # a new folder each round
             "bare": lambda: run_scenario(sc, None, record=False),
             "start": lambda: subprocess.run(cmd, check=True, capture_output=True),
         }
