@@ -14,23 +14,17 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from scipy import stats
 
-from hil.batch.sweep import (
-    _WORKER,
-    Results,
-    _payload,
-    draw_samples,
-    execute_run,
-    expand,
-    load_spec,
-    parse_spec,
-    read_results,
-    results_schema,
-    run_sweep,
-)
+from hil.batch.engine import Engine
+from hil.batch.plots import write_report
+from hil.batch.results import Results, read_results, results_schema
+from hil.batch.spec import draw_samples, expand, load_spec, parse_spec
+from hil.batch.sweep import _payload, run_sweep
+from hil.batch.worker import _WORKER, execute_run, flatten_metrics
 from hil.errors import ConfigError
 
 # wall-clock dependent metrics: everything else of a run is deterministic
@@ -188,8 +182,6 @@ def test_resume_from_results_with_other_columns_keeps_the_rows_in_the_new_column
     assert [r["frames_sent"] for r in back] == [None, 7] and back[0]["stabilized"] is True
 
 def _metrics_equal(row: dict, metrics: dict) -> None:
-    from hil.batch.sweep import flatten_metrics
-
     flat = {k: v for k, v in flatten_metrics(metrics).items() if k not in TIMING}
     assert flat, "no metrics"
     assert {k: row[k] for k in flat} == flat
@@ -291,10 +283,6 @@ def test_a_worker_s_reused_fmu_gives_the_trace_of_a_fresh_one(fmu_path):
 
 @pytest.mark.slow
 def test_a_task_that_fails_on_the_cluster_is_returned_as_its_error_when_asked():
-    import math
-
-    from hil.batch.sweep import Engine
-
     with Engine(workers=1, plants=[]) as engine:
         out = dict(engine.map_unordered(math.sqrt, [-1.0, 4.0], return_exceptions=True))
         assert isinstance(out[-1.0], ValueError) and out[4.0] == 2.0
@@ -321,10 +309,6 @@ def test_record_writes_each_run_s_folder_with_a_finished_recording(tmp_path):
                                   ['"controller.law" = ["lqr", "integrated"]', '"bus.latency_s" = [0.0, 0.002]']])
 def test_text_valued_keys_are_plotted_on_named_ticks(tmp_path, grid):
     """A grid over a law (text, not a number) gets its plots and summary: one point per named value."""
-    import pyarrow as pa
-
-    from hil.batch.plots import write_report
-
     spec = load_spec(_spec(tmp_path, "[grid]\n" + "\n".join(grid) + "\n"))
     laws = ["lqr", "integrated"] * (1 if len(grid) == 1 else 2)
     cols = {"run": list(range(len(laws))), "controller.law": laws, "seed": [0] * len(laws),

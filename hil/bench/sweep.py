@@ -17,7 +17,10 @@ from pathlib import Path
 
 import fmpy
 
-from hil.batch.sweep import Engine, _payload, execute_run, expand, parse_spec, run_sweep
+from hil.batch.engine import Engine
+from hil.batch.spec import expand, parse_spec
+from hil.batch.sweep import _payload, run_sweep
+from hil.batch.worker import execute_run
 from hil.realtime import rt
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario

@@ -18,7 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.batch.sweep import load_spec, run_sweep
+    from hil.batch.spec import load_spec
+    from hil.batch.sweep import run_sweep
     from hil.errors import ConfigError
 
     if args.resume and args.out is None:

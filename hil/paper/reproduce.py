@@ -2,7 +2,7 @@
 
 ``reproduce(out_dir)`` runs the cases of :data:`hil.paper.runs.EXPERIMENTS` under each of
 :data:`hil.paper.runs.CONDITIONS`, the stability sweeps on the realistic rig and a few reference runs that
-explain the differences from the published numbers, on the Dask workers of ``hil.batch.sweep.Engine``; then it writes ``report.md``,
+explain the differences from the published numbers, on the Dask workers of ``hil.batch.engine.Engine``; then it writes ``report.md``,
 ``paper.json``, the figures and one rerun recording per experiment.
 """
 from __future__ import annotations
@@ -94,7 +94,7 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], workers: int, progress: b
     """Every task on the sweep engine's workers; a generator function (a bisection) is a job of several runs."""
     from tqdm import tqdm
 
-    from hil.batch.sweep import Engine, task
+    from hil.batch.engine import Engine, task
 
     jobs = [fn(*args) if inspect.isgeneratorfunction(fn) else task(fn, *args) for _, fn, args in tasks]
     bar = tqdm(total=len(tasks), desc="paper", unit="run", disable=not progress, dynamic_ncols=True)
@@ -198,7 +198,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     ----------
     out_dir : folder to write into (created).
     quick : shorter runs and coarser sweeps (for tests): same structure, rougher numbers.
-    workers : worker processes of the Dask local cluster (``hil.batch.sweep.Engine``).
+    workers : worker processes of the Dask local cluster (``hil.batch.engine.Engine``).
     progress : show a progress bar on stderr.
     """
     from controller.design import cached_design

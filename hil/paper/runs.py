@@ -18,7 +18,7 @@ names condition 1 with x_dot from a continuous-time differentiator on x, as the 
 shows what estimating x_dot that way costs.
 
 Every function here is a plain module-level function of picklable arguments, so the workers of
-``hil.batch.sweep.Engine`` can run them; a stability limit is a job of one run at a time (:func:`stability_limit_steps`).
+``hil.batch.engine.Engine`` can run them; a stability limit is a job of one run at a time (:func:`stability_limit_steps`).
 """
 from __future__ import annotations
 
@@ -160,7 +160,7 @@ def stability_limit_steps(law: str, key: str, candidates: tuple[float, ...] | li
                           observer: str = "none") -> Generator[tuple, bool, dict[str, Any]]:
     """Bisection for the last of ``candidates`` (ordered from benign to harsh) that still stabilises.
 
-    A job of ``hil.batch.sweep.Engine.drive``: yields each run it needs as ``(stabilises_at, *args)`` and receives
+    A job of ``hil.batch.engine.Engine.drive``: yields each run it needs as ``(stabilises_at, *args)`` and receives
     whether it stabilised. Assumes one transition from stable to unstable along the list (checked at both ends).
     Returns ``{"law", "observer", "key", "limit", "first_unstable", "runs": [[value, stable], ...]}``; ``limit``
     is None when even the first candidate fails and ``first_unstable`` None when even the last succeeds.
