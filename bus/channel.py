@@ -71,6 +71,7 @@ import can
 from can.interfaces.virtual import VirtualBus
 from can.interfaces.virtual import channels_lock as virtual_channels_lock
 
+from bus import fast
 from bus.errors import BusError, ConfigError
 from bus.timing import IFS_BITS, TAIL_BITS, _stuff_bits, frame_bits
 
@@ -190,8 +191,6 @@ _new_object = object.__new__
 def _c_stuff_bits() -> Any:
     """``fastbus.stuff_bits(can_id, data)`` (bus.fast), or None where the extension is not available (the
     channel then counts with bus.timing's tables and caches the counts of repeated payloads)."""
-    from bus import fast
-
     mod = fast.module()
     return mod.stuff_bits if mod is not None else None
 

@@ -36,6 +36,7 @@ from pathlib import Path
 import cantools
 import cantools.database
 
+from bus import fast
 from bus.dbc import DATA_ID_ATTRIBUTE, DATA_ID_MODE_ATTRIBUTE, default_dbc_path, load_database
 from bus.errors import BusError, ConfigError
 
@@ -125,8 +126,6 @@ def crc8_j1850(data: bytes, init: int = 0xFF, xorout: int = 0xFF) -> int:
 def _crc8_function():
     """``fastbus.crc8`` (bus.fast: :func:`crc8_register` in C), or :func:`crc8_register` where the extension is
     not available: the same register either way."""
-    from bus import fast
-
     mod = fast.module()
     return mod.crc8 if mod is not None else crc8_register
 

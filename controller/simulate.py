@@ -17,6 +17,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from controller import observers as obs
+from controller.design import DesignConfig, cached_design
 from controller.errors import ConfigError
 from controller.laws import OBSERVER_INITS, OBSERVERS, check_choice, make_law
 from plant_fmu import reference
@@ -59,8 +60,6 @@ def simulate_closed_loop(law: str, observer: str = "none", *, gains: dict[str, A
         raise ConfigError(f"d_hold_s must be positive, got {d_hold_s!r}")
     p = params or reference.PlantParams()
     if gains is None:
-        from controller.design import DesignConfig, cached_design
-
         gains = cached_design(DesignConfig(params=p))
     u_of = make_law(law, gains)
     gp = gains["plant"]

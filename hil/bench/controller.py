@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -110,8 +111,6 @@ def run(args: argparse.Namespace) -> int:
     cold = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                 check=True).stdout.strip())
     with tempfile.TemporaryDirectory() as tmp:
-        import os
-
         old = os.environ.get("CARTPOLE_HIL_CACHE")
         os.environ["CARTPOLE_HIL_CACHE"] = tmp
         try:

@@ -5,6 +5,8 @@ import argparse
 import datetime as _dt
 from pathlib import Path
 
+from hil.errors import ConfigError
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", type=Path, help="the sweep spec (TOML: scenario, seeds, [set], [grid], [sample])")
@@ -18,9 +20,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # here, not at the top: hil.cli.main reads this module's arguments for `cartpole-hil sweep --help`, and
+    # hil.batch brings Dask, pyarrow, scipy and matplotlib (seconds to import)
     from hil.batch.spec import load_spec
     from hil.batch.sweep import run_sweep
-    from hil.errors import ConfigError
 
     if args.resume and args.out is None:
         raise ConfigError("--resume needs --out DIR (the folder of the sweep to complete)")

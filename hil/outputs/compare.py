@@ -197,7 +197,7 @@ def distinct_recordings(runs: Sequence[Run], workdir: Path) -> list[Path]:
     """The runs' recordings; where two share a recording id (runs in folders of the same name), a copy of the
     later one's data under the run's label as its id, so that the viewer keeps them apart (the copy has no
     blueprint of its own: the viewer shows it with the application's, which the other recordings carry)."""
-    from rerun.chunk import RrdReader
+    from rerun.chunk import RrdReader  # only to open the viewer: the tables need no rerun (a large import)
 
     rrds = [cli_view.recording_path(r.path) for r in runs]
     seen: set[str] = set()

@@ -14,6 +14,7 @@ import platform
 from pathlib import Path
 from typing import Any, Mapping
 
+from bus import fast
 from plant_fmu.toolchain import sha256_file
 
 # The distributions whose version can change a run's numbers or files (clarabel: cvxpy's LMI solver).
@@ -45,8 +46,6 @@ def _fmu_hash(path: str, mtime_ns: int, size: int) -> str:
 
 def provenance(fmu_path: Path, gains: Mapping[str, Any]) -> dict[str, Any]:
     """The ``provenance`` entry of metrics.json."""
-    from bus import fast
-
     st = Path(fmu_path).stat()
     return {"versions": package_versions(), "fmu_sha256": _fmu_hash(str(fmu_path), st.st_mtime_ns, st.st_size),
             "gains_sha256": gains_hash(gains),

@@ -86,6 +86,7 @@ TRACE_HEADER = (",".join(TRACE_COLUMNS) + "\n").encode()
 def write_trace_rows(f: Any, arrays: Mapping[str, np.ndarray]) -> None:
     """Append rows of trace.csv to the open binary file ``f`` (no header), in :func:`write_trace`'s number format:
     a trace written in chunks (a real-time run's, streamed) has the bytes of one written at once."""
+    # pyarrow only when a trace is written: `cartpole-hil run --help` imports this module
     import pyarrow as pa
     import pyarrow.csv as pa_csv
 
@@ -258,7 +259,7 @@ def time_ns(t: np.ndarray) -> np.ndarray:
 
 
 def _time_column(t: np.ndarray) -> Any:
-    import rerun as rr
+    import rerun as rr  # only when a recording is written: rerun is a large import
 
     return rr.TimeColumn("sim_time", duration=time_ns(t).astype("timedelta64[ns]"))
 
@@ -281,7 +282,7 @@ def blueprint(values: Mapping[str, np.ndarray] | None = None) -> Any:
     """The dashboard shown when the recording is opened: the cart and pole and the angles, the firmware beside
     them, then the cart, the force and the bus. ``values`` (entity -> values) fixes each view's y range so that
     its legend sits over empty plot."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # only when a recording is written: rerun is a large import
 
     def series_view(view: View) -> Any:
         rng = _y_range(view, [v for e in view.entities for v in _matching(e, values)]) if values else None
@@ -314,7 +315,7 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
                 recording_name: str = "run") -> None:
     """recording.rrd: every series of :data:`SERIES` on the simulation-time timeline ``sim_time`` (whole
     nanoseconds, rounded), written in columns, with the dashboard of :data:`VIEWS`."""
-    import rerun as rr
+    import rerun as rr  # only when a recording is written: rerun is a large import
 
     t = arrays["t"]
     values = {s.entity: series_values(arrays, s.column) for s in SERIES} if t.size else {}
@@ -359,7 +360,7 @@ def _write_animation(rec: Any, t: np.ndarray, x: np.ndarray, phi: np.ndarray, po
 
 
 def _animation_statics(rec: Any, pole_length: float) -> None:
-    import rerun as rr
+    import rerun as rr  # only when a recording is written: rerun is a large import
 
     rec.log("/animation/track", rr.LineStrips2D([[[-3.0 * pole_length, 0.0], [3.0 * pole_length, 0.0]]],
                                                 colors=[(120, 120, 120)]), static=True)
@@ -369,7 +370,7 @@ def _animation_statics(rec: Any, pole_length: float) -> None:
 
 def _animation_columns(rec: Any, ta: np.ndarray, xa: np.ndarray, pa: np.ndarray, pole_length: float) -> None:
     """The cart and pole at the frames ``ta`` (cart positions ``xa``, angles ``pa``)."""
-    import rerun as rr
+    import rerun as rr  # only when a recording is written: rerun is a large import
 
     cart_h = 0.1 * pole_length
     # y is drawn downward in rerun's 2D view: negate heights so that the pole points up.
@@ -420,7 +421,7 @@ class StreamedRecording:
 
     def __init__(self, path: Path, *, application_id: str = "cartpole-hil", pole_length: float = 1.0,
                  recording_name: str = "run", period_s: float = 1e-3) -> None:
-        import rerun as rr
+        import rerun as rr  # only when a recording is written: rerun is a large import
 
         self.path = Path(path)
         self._rec = rec = rr.RecordingStream(application_id, recording_id=recording_name)
@@ -445,7 +446,7 @@ class StreamedRecording:
 
     def rows(self, table: np.ndarray) -> None:
         """A chunk of ticks: rows of ROW_COLUMNS, in order."""
-        import rerun as rr
+        import rerun as rr  # only when a recording is written: rerun is a large import
 
         if not len(table):
             return
@@ -467,7 +468,7 @@ class StreamedRecording:
 
     def frames(self, t: np.ndarray, latency: np.ndarray) -> None:
         """A chunk of delivered frames: their delivery times and latencies, s."""
-        import rerun as rr
+        import rerun as rr  # only when a recording is written: rerun is a large import
 
         if not t.size:
             return
@@ -478,7 +479,7 @@ class StreamedRecording:
     def finish(self, can_error_history: Mapping[str, Mapping[str, list]] | None, t: np.ndarray) -> None:
         """The CAN nodes' series at the ticks ``t`` of the whole run, the dashboard with its y ranges; closes the
         file (with its footer)."""
-        import rerun as rr
+        import rerun as rr  # only when a recording is written: rerun is a large import
 
         for s, v in can_node_series(can_error_history, t) if t.size else []:
             self._rec.log(s.entity, rr.SeriesLines(names=s.legend, colors=[s.color]), static=True)

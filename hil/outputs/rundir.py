@@ -313,6 +313,8 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
 
     Call it with the terminating signals held (hil.rig.signals.deferred). Raises OutputError naming the file.
     """
+    # here, not at the top: `cartpole-hil run --help` imports this module, and these bring the codec and
+    # cantools (a tenth of a second); a run has them loaded by now
     from bus.codec import write_effective_dbc
     from hil.rig.wiring import codec_config
 

@@ -15,10 +15,30 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from tqdm import tqdm
 
+from controller.design import DesignConfig, cached_design
+from hil.batch.engine import Engine, task
+from hil.paper import explain as paper_explain
+from hil.paper import gaps as paper_gaps
 from hil.paper import runs
+from hil.paper.claims import evaluate
+from hil.paper.disturbance import disturbance_effect, seed_spread
 from hil.paper.explain import extra_tasks
-from hil.paper.tables import TABLE2_COLUMNS, TABLE3_ROWS, case_metrics, table2, table3
+from hil.paper.figures import paper_figures
+from hil.paper.record import write_recording
+from hil.paper.report import paper_json, render_report
+from hil.paper.tables import (
+    RESPONSE_BAND,
+    RESPONSE_DWELL_S,
+    TABLE2_COLUMNS,
+    case_metrics,
+    table2,
+    table3,
+)
+from hil.rig.scenario import load_scenario
+from plant_fmu.build import build_fmu
+from plant_fmu.reference import PlantParams
 
 LAWS = tuple(TABLE2_COLUMNS.values())
 # Swept on the realistic rig: the Table 2 controllers (backward differences) and the integrated one with each
@@ -45,9 +65,6 @@ def _sweep_name(law: str, observer: str) -> str:
 
 def _paper_g98(case: runs.Case, duration_s: float) -> tuple[str, dict]:
     """The text's g = 9.8 (plant and design) for the LQR case of Table 2, under condition 1, and its LQR gain."""
-    from controller.design import DesignConfig, cached_design
-    from plant_fmu.reference import PlantParams
-
     params = PlantParams(g=9.8)
     m = case_metrics(runs.run_case("paper", case, duration_s, params=params))
     m["lqr_K"] = [float(v) for v in cached_design(DesignConfig(params=params))["lqr"]["K"]]
@@ -92,10 +109,6 @@ def _tasks(settings: dict[str, Any]) -> list[tuple[str, Callable, tuple]]:
 
 def _execute(tasks: list[tuple[str, Callable, tuple]], workers: int, progress: bool) -> list[tuple[str, Any]]:
     """Every task on the sweep engine's workers; a generator function (a bisection) is a job of several runs."""
-    from tqdm import tqdm
-
-    from hil.batch.engine import Engine, task
-
     jobs = [fn(*args) if inspect.isgeneratorfunction(fn) else task(fn, *args) for _, fn, args in tasks]
     bar = tqdm(total=len(tasks), desc="paper", unit="run", disable=not progress, dynamic_ncols=True)
     out: list[tuple[str, Any]] = []
@@ -137,8 +150,6 @@ def _agreement(metrics: dict, traces: dict, duration_s: float, fine: dict) -> di
     """Condition 2 against condition 1, run by run: trajectories on the reference grid, the figures of merit,
     and whether the ideal rig's force limit is out of reach of the force condition 1 asks for; ``fine`` holds
     the traces of some runs at ``FINE_PERIOD_S``, whose differences show how the rig's converge with the tick."""
-    from controller.design import cached_design
-
     agr: dict[str, Any] = {"runs": {}, "tolerances": AGREEMENT_TOL, "fine_period_s": FINE_PERIOD_S,
                            "transient_s": TRANSIENT_S, "lqr_k_x": float(cached_design()["lqr"]["K"][0])}
     cases_by_name = {(c.experiment, c.name): c for cs in runs.EXPERIMENTS.values() for c in cs}
@@ -201,18 +212,6 @@ def reproduce(out_dir: Path, *, quick: bool = False, workers: int = 2, progress:
     workers : worker processes of the Dask local cluster (``hil.batch.engine.Engine``).
     progress : show a progress bar on stderr.
     """
-    from controller.design import cached_design
-    from hil.paper import explain as paper_explain
-    from hil.paper import gaps as paper_gaps
-    from hil.paper.claims import evaluate
-    from hil.paper.disturbance import disturbance_effect, seed_spread
-    from hil.paper.figures import paper_figures
-    from hil.paper.record import write_recording
-    from hil.paper.report import paper_json, render_report
-    from hil.paper.tables import RESPONSE_BAND, RESPONSE_DWELL_S
-    from hil.rig.scenario import load_scenario
-    from plant_fmu.build import build_fmu
-
     wall0 = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -28,6 +28,12 @@ from typing import Any, Generator, Mapping
 
 import numpy as np
 
+from controller.simulate import simulate_closed_loop
+from hil.paper.tables import case_metrics, stabilized
+from hil.rig.disturbance import HeldSignal, white_noise_samples
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
+
 CONDITIONS = ("paper", "ideal_rig", "realistic_rig")
 LIKE_FIRMWARE = "paper_hoicd_x_dot"  # condition 1 with x_dot estimated as the firmware does
 RIG_OVERRIDES: dict[str, dict[str, Any]] = {
@@ -75,8 +81,6 @@ SPREAD_SEEDS = (1, 2, 3, 4)  # with SEED: five realisations of the disturbance, 
 
 def disturbance_signal(duration_s: float, seed: int = SEED):
     """The disturbance d(t) shared by every condition: the rig's own generator, seed and hold time."""
-    from hil.rig.disturbance import HeldSignal, white_noise_samples
-
     return HeldSignal(white_noise_samples(NOISE_POWER, NOISE_SAMPLE_S, duration_s, seed), NOISE_SAMPLE_S)
 
 
@@ -106,8 +110,6 @@ def run_case(condition: str, case: Case, duration_s: float, seed: int = SEED, **
         return _run_reference(case, duration_s, seed, cart_velocity="hoicd", **extra)
     if condition == "paper":
         return _run_reference(case, duration_s, seed, **extra)
-    from hil.rig.master import run_scenario
-    from hil.rig.scenario import load_scenario
 
     result = run_scenario(load_scenario(None, scenario_overrides(condition, case, duration_s, seed, **extra)),
                           None, record=False)
@@ -119,8 +121,6 @@ def run_case(condition: str, case: Case, duration_s: float, seed: int = SEED, **
 
 def _run_reference(case: Case, duration_s: float, seed: int, observer_init: str = "zero", params: Any = None,
                    cart_velocity: str = "exact") -> dict[str, np.ndarray]:
-    from controller.simulate import simulate_closed_loop
-
     out = simulate_closed_loop(
         case.law, case.observer, phi0=PHI0, x0=0.0, duration=duration_s, params=params,
         d_fn=disturbance_signal(duration_s, seed) if case.disturbed else None, observer_init=observer_init,
@@ -130,23 +130,17 @@ def _run_reference(case: Case, duration_s: float, seed: int, observer_init: str 
 
 def run_and_measure(condition: str, case: Case, duration_s: float) -> tuple[str, Case, dict, dict]:
     """Pool task: run a case and return ``(condition, case, metrics, trace)``."""
-    from hil.paper.tables import case_metrics
-
     trace = run_case(condition, case, duration_s)
     return condition, case, case_metrics(trace), trace
 
 
 def measure_seed(condition: str, case: Case, duration_s: float, seed: int) -> tuple[str, int, dict]:
     """Pool task: the metrics of a case with another seed of the disturbance, ``(case name, seed, metrics)``."""
-    from hil.paper.tables import case_metrics
-
     return case.name, seed, case_metrics(run_case(condition, case, duration_s, seed))
 
 
 def stabilises(law: str, duration_s: float, observer: str = "none", **overrides: Any) -> bool:
     """Whether ``law`` with ``observer`` ("none": backward differences) stabilises from pi/9 on the realistic rig."""
-    from hil.paper.tables import stabilized
-
     case = Case("sweep", law, law, observer)
     return stabilized(run_case("realistic_rig", case, duration_s, **overrides))
 
