@@ -138,7 +138,7 @@ def solve_pdc_lmis(cfg: DesignConfig, z_min: list[float], z_max: list[float]) ->
     V = x' S^-1 x on the blended closed loop at random points of the z box (check_lyapunov), before the result
     is accepted.
     """
-    import cvxpy as cp  # here, not at the top: seconds to import, and needed only without cached gains
+    import cvxpy as cp  # the one import left in a function (see hil.cli): seconds, and only without cached gains
 
     p = cfg.params
     mats = [fuzzy.ts_matrices(fuzzy.corner(m, z_min, z_max), p) for m in range(fuzzy.N_RULES)]

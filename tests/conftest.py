@@ -24,20 +24,52 @@ def strict_requested() -> bool:
     return os.environ.get("_CARTPOLE_HIL_STRICT_GIVEN", "").strip() not in ("", "0")
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config: pytest.Config) -> None:
+    """Both cores by default, as `-n auto --dist loadfile` (a test file to a worker), but only where the command
+    line leaves it open: not with -n N (-n 0: one process), not without xdist (-p no:xdist), and not with --pdb
+    or --trace (xdist itself runs `-n auto` in one process then, where the debugger can read the terminal)."""
+    if not config.pluginmanager.hasplugin("xdist") or config.option.numprocesses is not None:
+        return
+    if hasattr(config, "workerinput") or os.environ.get("PYTEST_XDIST_WORKER"):  # a worker, or a pytest a test
+        return  # starts: never workers of workers
+    if config.getoption("trace", False):  # --trace: the debugger at each test's start, in this process
+        config.option.numprocesses = 0
+        return
+    config.option.numprocesses = "auto"
+    if config.option.dist == "no":
+        config.option.dist = "loadfile"
+
+
 #: A real-time loop whose CPU the hypervisor took for more than this share of the run cannot keep time on this VM.
 STARVED_SHARE = 0.04
+#: ... and it was late for it when a tick came this much after its deadline (a whole 1 ms control period).
+LATE_TICK_S = 1e-3
 
 
 def skip_if_the_host_starved(metrics: Iterable[Mapping[str, Any]]) -> None:
-    """Call when a real-time verdict failed: skip the test, naming the figures, when the hypervisor took more than
-    STARVED_SHARE of a loop's CPU (realtime_setup.cpu_steal_s, from /proc/stat), since no loop keeps its deadlines
-    then (the rig's own summary says so); otherwise return, and the test's assertions judge the run."""
+    """Call when a real-time verdict failed, after every assertion that does not depend on timing: skip the test,
+    naming the figures, only when one side's own run shows both causes and effect. Cause: the hypervisor took
+    more than STARVED_SHARE of one CPU's time over the loop (realtime_setup.cpu_steal_s, from /proc/stat, is the
+    loop's CPU when pinned, the sum over all CPUs when not: then divided by their number). Effect: the loop was
+    late (metrics.json: deadline_misses > 0 and lateness_max_s, the latest tick, over LATE_TICK_S). Otherwise
+    return, and the test's assertions judge the run: a failure without late ticks is the rig's, whatever the
+    steal. (The figures are the whole run's: metrics.json has no per-tick lateness to place the late ticks.)"""
+    n_cpus = os.cpu_count() or 1
     for m in metrics:
-        steal = (m.get("realtime_setup") or {}).get("cpu_steal_s")
-        run_s = m.get("sim_time_s") or 0.0
-        if steal is not None and run_s > 0 and steal > STARVED_SHARE * run_s:
-            pytest.skip(f"the hypervisor took {steal * 1e3:.0f} ms of the {m.get('side', 'loop')}'s CPU in a "
-                        f"{run_s:.1f} s real-time run (over {100 * STARVED_SHARE:.0f} %): the host, not the rig")
+        setup = m.get("realtime_setup") or {}
+        steal = setup.get("cpu_steal_s")
+        loop_s = m.get("wall_time_s") or m.get("sim_time_s") or 0.0
+        if steal is None or loop_s <= 0:
+            continue
+        pinned = setup.get("cpu") is not None
+        per_cpu = steal if pinned else steal / n_cpus
+        misses, worst = m.get("deadline_misses") or 0, m.get("lateness_max_s")
+        if per_cpu > STARVED_SHARE * loop_s and misses > 0 and worst is not None and worst > LATE_TICK_S:
+            where = f"CPU {setup['cpu']}" if pinned else f"each of the {n_cpus} CPUs (on average)"
+            pytest.skip(f"the hypervisor took {per_cpu * 1e3:.0f} ms of {where} in the {m.get('side', 'loop')}'s "
+                        f"{loop_s:.1f} s real-time loop (over {100 * STARVED_SHARE:.0f} %), and the loop was late: "
+                        f"{misses} deadline misses, the latest tick {worst * 1e3:.1f} ms late: the host, not the rig")
 
 
 @pytest.fixture(scope="session")

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 import subprocess
 import sys
 
@@ -9,7 +11,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from hil.outputs.compare import divergence
+from hil.outputs.compare import divergence, elide, fit_widths
 from hil.outputs.recorder import TRACE_COLUMNS, read_trace
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
@@ -57,7 +59,7 @@ def test_first_difference_of_two_seeds_and_equal_seeds(runs):
 
 def test_every_metric_side_by_side_with_its_difference(runs):
     a, b = runs["a/seed1"], runs["seed2"]
-    res = _cli(str(a), str(b), "--no-view")
+    res = _cli(str(a), str(b), "--no-view", "--wide")
     ma, mb = (json.loads((p / "metrics.json").read_text()) for p in (a, b))
     rows = {ln.split()[0]: ln.split() for ln in res.stdout.splitlines() if ln.split()}
 
@@ -115,3 +117,54 @@ def test_interpolates_onto_the_reference_ticks_when_the_rates_differ():
 def test_bad_input_is_one_error_line(args, message):
     res = _cli(*args)
     assert res.returncode == 2 and res.stderr.startswith(f"error: {message}") and len(res.stderr.splitlines()) == 1
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+    return out
+
+
+def test_tables_fit_120_columns_with_long_values_elided_in_the_middle(runs):
+    """The default tables are at most 120 wide; a long value (the FMU's sha256, from metrics.json) shows as its
+    own start and end around '...'; --wide prints it whole."""
+    a, b = runs["a/seed1"], runs["seed2"]
+    narrow, wide = _cli(str(a), str(b), "--no-view"), _cli(str(a), str(b), "--no-view", "--wide")
+    assert narrow.returncode == 0 and wide.returncode == 0, narrow.stderr + wide.stderr
+    flat = _flat(json.loads((a / "metrics.json").read_text()))
+    long_values = {k: v for k, v in flat.items() if isinstance(v, str) and len(v) > 40}
+    assert long_values, "no long value to elide"
+    assert max(len(ln) for ln in wide.stdout.splitlines()) > 120  # the case at hand: it would not fit
+    assert max(len(ln) for ln in narrow.stdout.splitlines()) <= 120
+    for key, value in long_values.items():
+        assert value in wide.stdout
+        assert value not in narrow.stdout
+        shown = [c for ln in narrow.stdout.splitlines() for c in ln.split() if "..." in c and
+                 c.startswith(value[:4]) and c.endswith(value[-4:])]
+        assert shown, key
+        head, tail = shown[0].split("...")
+        assert value.startswith(head) and value.endswith(tail) and abs(len(head) - len(tail)) <= 1
+
+
+def test_elision_and_widths():
+    assert elide("abcdefghij", 10) == "abcdefghij"
+    assert elide("abcdefghijklmnop", 9) == "abc...nop" and len(elide("x" * 99, 20)) == 20
+    assert fit_widths([10, 20, 30], 100) == [10, 20, 30]  # fits: unchanged
+    w = fit_widths([60, 64, 64, 24], 120)  # the widest cut to one common width, as little as needed
+    assert sum(w) + 2 * 3 <= 120 and sum(w) + 2 * 3 > 117 and w[3] == 24 and w[0] == w[1] == w[2]
+    assert fit_widths([50] * 10, 120) == [12] * 10  # never below the floor: then the table is wider
+
+
+def test_without_a_display_the_tables_and_a_note_naming_web_exit_0(runs):
+    """The tables are the job: without a display (and without --web) compare prints them, then one note that
+    names --web, and exits 0, with nothing on stderr."""
+    a, b = runs["a/seed1"], runs["seed2"]
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    res = subprocess.run([sys.executable, "-m", "hil.cli", "compare", str(a), str(b)], capture_output=True,
+                         text=True, timeout=120, env=env)
+    assert res.returncode == 0 and res.stderr == ""
+    lines = res.stdout.splitlines()
+    assert lines[0].split()[:1] == ["metric"] and any(ln.startswith("frames_sent ") for ln in lines)
+    notes = [ln for ln in lines if ln.startswith("note:")]
+    assert notes == [lines[-1]] and "--web" in notes[0] and re.search(r"\bno display\b", notes[0])

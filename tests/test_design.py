@@ -254,3 +254,19 @@ def test_design_command_writes_the_gains_the_rig_uses(tmp_path) -> None:
     assert written["design_inputs"] == used["design_inputs"]  # region 12 rad/s, not the 4 rad/s it once had
     assert np.allclose(written["ts"]["F"], used["ts"]["F"], rtol=1e-6, atol=1e-6)
     assert np.allclose(written["lqr"]["K"], used["lqr"]["K"], rtol=0, atol=1e-9)
+
+
+def test_an_infeasible_design_names_the_scenario_keys_that_made_it_so():
+    """A 1000 kg pendulum on the default cart: no T-S PDC gains for the default region. The rig's error names
+    the scenario keys away from their defaults (plant.m_p, plant.b_cart), not the others, with the LMI region."""
+    from hil.errors import ConfigError as ScenarioError
+    from hil.rig.scenario import load_scenario
+    from hil.rig.wiring import DESIGN_KEYS, gains_for
+
+    sc = load_scenario(None, ["plant.m_p=1000", "plant.b_cart=1.0"])
+    with pytest.raises(ScenarioError) as err:
+        gains_for(sc)
+    msg = str(err.value)
+    assert msg.startswith("scenario keys plant.m_p = 1000.0, plant.b_cart = 1.0 (the plant the gains are designed for): ")
+    assert "T-S PDC LMIs are infeasible for region |phi| <= 0.785398 rad" in msg and "controller.gains" in msg
+    assert not any(f"plant.{k} " in msg for k in DESIGN_KEYS if k not in ("m_p", "b_cart"))

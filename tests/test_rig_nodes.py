@@ -15,6 +15,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from can.interfaces.virtual import VirtualBus
 from conftest import skip_if_the_host_starved
 
 from bus.codec import MODE_RUN, ForceTx, FrameLayout
@@ -30,6 +31,21 @@ _names = itertools.count()
 
 def _channel() -> str:
     return f"nodes-test-{os.getpid()}-{next(_names)}"
+
+
+class _ListeningBus(VirtualBus):
+    """A virtual bus that tells when its node listens: ``listening`` is set at its first recv() that finds no frame
+    waiting (the node has dropped what was queued before it listened, and waits for the next frame)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.listening = threading.Event()
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = super().recv(timeout)
+        if msg is None:
+            self.listening.set()
+        return msg
 
 
 @pytest.fixture()
@@ -62,17 +78,18 @@ def test_split_nodes_wait_for_each_other_and_stabilise(fmu_path, tmp_path, fine_
     assert p.metrics["wait_s"] > 0.3  # it waited for the controller (0.3 s and the controller's set-up) ...
     phi = p.columns["phi"]
     assert phi[0] == pytest.approx(math.pi / 9, abs=1e-12)  # ... holding the initial state, not falling
-    if not (p.metrics["stabilized"] and c.metrics["stabilized"]):
-        skip_if_the_host_starved([p.metrics, c.metrics])
-    assert p.metrics["stabilized"] and c.metrics["stabilized"]
     assert np.max(np.abs(p.columns["u_applied"])) > 10.0  # the controller really drove the cart
     assert abs(p.metrics["started_unix_s"] - c.metrics["started_unix_s"]) < 0.05
-    for side in ("plant", "controller"):
-        m = json.loads((tmp_path / side / "metrics.json").read_text())
-        assert m["side"] == side and m["stabilized"] is True
+    files = {side: json.loads((tmp_path / side / "metrics.json").read_text()) for side in ("plant", "controller")}
+    for side, m in files.items():
+        assert m["side"] == side and m["stabilized"] == {"plant": p, "controller": c}[side].metrics["stabilized"]
         trace = read_trace(tmp_path / side / "trace.csv")
         assert trace["t"].size == m["ticks"] > 2900
     assert p.metrics["actuation_delay_p50_s"] is not None and 0 <= p.metrics["actuation_delay_p50_s"] < 0.05
+    # the verdict last: only it depends on the loops keeping time
+    if not (p.metrics["stabilized"] and c.metrics["stabilized"]):
+        skip_if_the_host_starved([p.metrics, c.metrics])
+    assert p.metrics["stabilized"] and c.metrics["stabilized"]
     # the controller's view: it measured the angle the plant had (quantised to the encoder's counts)
     lsb = 2 * math.pi / sc["sensor.encoder_cpr"]
     assert np.nanmax(np.abs(c.columns["phi_meas"][-1000:])) < 0.05 + lsb
@@ -273,11 +290,11 @@ def test_controller_side_is_not_stabilized_when_the_frames_stop(tmp_path, fine_s
     layout = FrameLayout.load(codec_config(sc))
     channel = _channel()
     with can.Bus(interface="virtual", channel=channel) as plant_bus, \
-            can.Bus(interface="virtual", channel=channel) as ctrl_bus:
-        def plant() -> None:  # an upright, still pendulum for 1 s, then the plant is gone
+            _ListeningBus(channel=channel) as ctrl_bus:
+        def plant() -> None:  # from the node's first listen: an upright, still pendulum for 1 s, then nothing
             tx = EncoderTx(layout)
-            # from the node's first frame (its loop runs: it listens); frames before would be dropped unheard
-            assert plant_bus.recv(timeout=30) is not None
+            if not ctrl_bus.listening.wait(60):
+                return  # the node never listened: it fails on its own (no valid EncoderAngle frame)
             t0 = time.perf_counter()
             while time.perf_counter() - t0 < 1.0:
                 plant_bus.send(can.Message(arbitration_id=layout.encoder_id, data=tx.pack(0.0, 0.0),

@@ -229,3 +229,31 @@ def test_a_plant_without_an_lqr_solution_is_a_design_error_not_a_crash():
         design.design(design.DesignConfig(params=PlantParams(b_pivot=1e6)))
     with pytest.raises(ConfigError, match=r"'plant.b_pivot' must be in \[0, 100\]"):
         load_scenario(None, ["plant.b_pivot=1e6"])
+
+
+def _listed_numbers(message: str, values: list[float]) -> None:
+    """The value list after 'got ' in ``message`` holds whole numbers only: the first values of ``values`` in
+    order, each as its full repr, then ', ...' where the list is cut."""
+    shown = message.split("got ", 1)[1]
+    assert shown.endswith(", ...") and len(shown) <= 60
+    items = shown[:-len(", ...")].lstrip("[").split(", ")
+    assert items and [float(v) for v in items] == values[:len(items)]
+    assert all(item == repr(v) for item, v in zip(items, values))
+
+
+def test_a_long_value_list_in_a_scenario_error_is_cut_between_numbers():
+    values = [1.2345678901234567 + i / 7 for i in range(30)]
+    with pytest.raises(ConfigError, match=r"'plant.m_p' must be float, got \[") as err:
+        load_scenario(None, ["plant.m_p=[" + ", ".join(repr(v) for v in values) + "]"])
+    _listed_numbers(str(err.value), values)
+
+
+
+def test_shown_values_are_cut_between_items_and_huge_integers_told_by_length():
+    from controller.errors import shown
+
+    assert shown("[1.5, 2.5]") == "[1.5, 2.5]"
+    assert shown(str([10 ** 400, 7])) == "[<401 digits>, 7]"
+    cut = shown(str(list(range(1000, 1100))), 40)
+    assert len(cut) <= 40 and cut.endswith(", ...")
+    assert [int(v) for v in cut[1:-5].split(", ")] == list(range(1000, 1000 + cut.count(",")))

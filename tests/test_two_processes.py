@@ -60,20 +60,13 @@ def test_two_processes_over_udp_multicast(tmp_path, first):
     time.sleep(0.5)  # the first one is up and waiting for the other
     procs[second] = _node(second, port, tmp_path / second)
     outs = {side: p.communicate(timeout=120) for side, p in procs.items()}
-    if any(p.returncode == 1 for p in procs.values()):  # an expectation failed: was it the host's doing?
-        skip_if_the_host_starved(json.loads((tmp_path / side / "metrics.json").read_text()) for side in procs
-                                 if (tmp_path / side / "metrics.json").exists())
-    for side, p in procs.items():
-        assert p.returncode == 0, f"{side}: {outs[side][0][-2000:]} {outs[side][1][-2000:]}"
-        assert outs[side][0].startswith(f"{side} ") and "expectations: 1 held, 0 failed" in outs[side][0]
+    for side, p in procs.items():  # 0, or 1: an expectation failed (the verdict, judged last)
+        assert p.returncode in (0, 1), f"{side}: {outs[side][0][-2000:]} {outs[side][1][-2000:]}"
+        assert outs[side][0].startswith(f"{side} ")
     plant = json.loads((tmp_path / "plant" / "metrics.json").read_text())
     ctrl = json.loads((tmp_path / "controller" / "metrics.json").read_text())
-    assert plant["stabilized"] is True and ctrl["stabilized"] is True
     if first == "plant":
         assert plant["wait_s"] > 0.5  # it held the pendulum until the controller came
-    for side in ("plant", "controller"):
-        (case,) = ET.parse(str(tmp_path / side) + ".xml").getroot().iter("testcase")
-        assert case.get("name") == "expect.stabilized" and case.find("failure") is None
     assert abs(plant["started_unix_s"] - ctrl["started_unix_s"]) < 0.05
 
     db = cantools.database.load_file(str(tmp_path / "plant" / "cartpole.dbc"))
@@ -87,3 +80,14 @@ def test_two_processes_over_udp_multicast(tmp_path, first):
     assert tx[0]["PhiAngle"] == pytest.approx(math.pi / 9, abs=2 * math.pi / 4096)  # held at the start
     assert max(abs(d["Force"]) for d in rx) > 10.0
     assert frames[0].timestamp > 1e9  # Unix time: the two nodes' logs line up
+
+    # the verdict last: only it depends on the loops keeping time
+    if any(p.returncode == 1 for p in procs.values()):  # an expectation failed: was it the host's doing?
+        skip_if_the_host_starved([plant, ctrl])
+    for side, p in procs.items():
+        assert p.returncode == 0, f"{side}: {outs[side][0][-2000:]} {outs[side][1][-2000:]}"
+        assert "expectations: 1 held, 0 failed" in outs[side][0]
+    assert plant["stabilized"] is True and ctrl["stabilized"] is True
+    for side in ("plant", "controller"):
+        (case,) = ET.parse(str(tmp_path / side) + ".xml").getroot().iter("testcase")
+        assert case.get("name") == "expect.stabilized" and case.find("failure") is None

@@ -3,8 +3,10 @@
 Prints every metric of metrics.json for each run with its difference from the first run, then where each
 run's trace first departs from the first run's (per trace.csv column: the time, both values, the difference,
 and the largest difference over the run), then opens the runs' recordings together in one rerun viewer (each
-its own recording; ``--web`` serves it to a browser). Traces sampled at other times than the first run's are
-compared at the first run's ticks by linear interpolation, inside the time both cover.
+its own recording; ``--web`` serves it to a browser; without a display and without ``--web`` it prints a note
+that names ``--web`` instead). Traces sampled at other times than the first run's are compared at the first run's
+ticks by linear interpolation, inside the time both cover. The tables fit :data:`WIDTH` columns, the longest
+values elided in the middle (``--wide``: every value in full).
 """
 from __future__ import annotations
 
@@ -24,6 +26,9 @@ from hil.errors import ConfigError
 from hil.outputs.recorder import TRACE_COLUMNS, read_trace
 
 TIME_TOL_S = 1e-12  # two runs tick at the same times when their time columns agree to this
+WIDTH = 120  # columns of a table without --wide
+MIN_CELL = 12  # no column is cut narrower than this to fit WIDTH (many runs: the table is wider then)
+ELISION = "..."
 
 
 @dataclass
@@ -52,6 +57,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--atol", type=float, default=0.0,
                    help="traces differ where |difference| > ATOL (default 0: any difference)")
     p.add_argument("--no-view", action="store_true", help="print the tables only, do not open the viewer")
+    p.add_argument("--wide", action="store_true",
+                   help=f"print every value in full (default: tables fit {WIDTH} columns, long values elided in the "
+                        "middle)")
     cli_view.add_viewer_arguments(p)
 
 
@@ -185,8 +193,34 @@ def divergence_table(runs: Sequence[Run], atol: float) -> tuple[list[str], list[
     return lines, rows
 
 
-def render(rows: Sequence[Sequence[str]]) -> str:
+def elide(text: str, width: int) -> str:
+    """``text`` cut to ``width`` characters by taking out its middle (its start and end stay readable)."""
+    if len(text) <= width:
+        return text
+    keep = max(width - len(ELISION), 0)
+    head = (keep + 1) // 2
+    return text[:head] + ELISION + text[len(text) - (keep - head):]
+
+
+def fit_widths(widths: Sequence[int], total: int, sep: int = 2, floor: int = MIN_CELL) -> list[int]:
+    """Column widths whose table (columns ``sep`` apart) is at most ``total`` wide: the widest columns are cut
+    to one common width, as little as needed, never below ``floor`` (nor below their own width)."""
+    room = total - sep * (len(widths) - 1)
+    if sum(widths) <= room:
+        return list(widths)
+    cap = max(widths)
+    while cap > floor and sum(min(w, cap) for w in widths) > room:
+        cap -= 1
+    return [min(w, cap) for w in widths]
+
+
+def render(rows: Sequence[Sequence[str]], width: int | None = WIDTH) -> str:
+    """The rows as a table (first column left-aligned, the others right-aligned); at most ``width`` columns
+    wide where the floor of :func:`fit_widths` allows, the cells too long elided in the middle (None: all)."""
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    if width is not None:
+        widths = fit_widths(widths, width)
+        rows = [[elide(c, w) for c, w in zip(r, widths)] for r in rows]
     lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))).rstrip()
              for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
@@ -226,14 +260,20 @@ def run(args: argparse.Namespace) -> int:
     if args.port is not None and not args.web:
         raise ConfigError(f"--port {args.port} is the web viewer's port: add --web")
     runs = [load_run(p, label) for p, label in zip(args.runs, labels(args.runs))]
-    print(render(metrics_table(runs)))
+    width = None if args.wide else WIDTH
+    print(render(metrics_table(runs), width))
     lines, rows = divergence_table(runs, args.atol)
     print()
     print("\n".join(lines))
     if len(rows) > 1:
         print()
-        print(render(rows))
+        print(render(rows, width))
     if args.no_view:
+        return 0
+    if not (args.web or args.print_command or cli_view.has_display()):  # the tables were the job: no error
+        print()
+        print("note: no display (DISPLAY, WAYLAND_DISPLAY unset) for the viewer: --web serves the recordings to a "
+              "browser")
         return 0
     workdir = Path(tempfile.mkdtemp(prefix="cartpole-hil-compare-"))
     try:

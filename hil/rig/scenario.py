@@ -18,6 +18,7 @@ import tomli_w
 from bus.restbus import shipped_dbc_dir
 from controller.design import load_gains
 from controller.errors import ConfigError as GainsError
+from controller.errors import shown
 from hil.errors import ConfigError
 from hil.outputs import files
 
@@ -427,11 +428,10 @@ def _parse_value(text: str) -> Any:
 
 
 def _show(value: Any, limit: int = 60) -> str:
-    """repr of a value for a message, cut short (a value may be a huge number or list)."""
+    """repr of a value for a message, cut short between two items (a value may be a huge number or list)."""
     if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10 ** 30:
         return f"{'-' if value < 0 else ''}an integer of {len(str(abs(value)))} digits"
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + "..."
+    return shown(repr(value), limit)
 
 
 def _coerce(dotted: str, spec: Key, value: Any, base: Path | None = None) -> Any:

@@ -12,10 +12,11 @@ from bus.restbus import arbitration_key, check_collisions, load_plan, resolve_db
 from bus.timing import offered_load, worst_case_bits
 from controller.cfirmware import CFirmware
 from controller.design import DesignConfig, cached_design, load_gains
+from controller.errors import DesignError
 from controller.firmware import Firmware
 from hil.errors import ConfigError
 from hil.rig.ioboard import IoBoard
-from hil.rig.scenario import Scenario
+from hil.rig.scenario import SCHEMA, Scenario
 from plant_fmu.reference import PlantParams
 
 PIL_FIRMWARES = {"qemu-m4": "double", "qemu-m4-float": "float"}  # controller.pil.link.FIRMWARES
@@ -28,18 +29,35 @@ def plant_params_and_start(sc: Scenario) -> tuple[dict[str, float], dict[str, fl
     return ({k: float(plant[k]) for k in PLANT_PARAMETERS}, {k: float(plant[k]) for k in PLANT_START})
 
 
+DESIGN_KEYS = ("m_p", "m_c", "l", "g", "b_cart", "b_pivot")  # the [plant] keys the gains are designed from
+
+
 def reference_params(sc: Scenario) -> Any:
     """The scenario's plant as the Python reference model's parameters (what the controller is designed for)."""
     p = sc.section("plant")
-    return PlantParams(m_p=p["m_p"], m_c=p["m_c"], l=p["l"], g=p["g"], b_cart=p["b_cart"], b_pivot=p["b_pivot"])
+    return PlantParams(**{k: p[k] for k in DESIGN_KEYS})
 
 
 def gains_for(sc: Scenario) -> dict[str, Any]:
-    """The gains document of a scenario: its gains.json, or the cached design for its plant."""
+    """The gains document of a scenario: its gains.json, or the cached design for its plant.
+
+    Raises
+    ------
+    ConfigError
+        No design for the scenario's plant: the message names the scenario keys that made it so (those of
+        :data:`DESIGN_KEYS` away from their defaults, for which the design exists) and the design's own error.
+    """
     path = sc["controller.gains"]
     if path:
         return load_gains(path)
-    return cached_design(DesignConfig(params=reference_params(sc)))
+    try:
+        return cached_design(DesignConfig(params=reference_params(sc)))
+    except DesignError as exc:
+        keys = [f"plant.{k}" for k in DESIGN_KEYS if sc[f"plant.{k}"] != SCHEMA["plant"][k].default] or \
+            [f"plant.{k}" for k in DESIGN_KEYS]
+        raise ConfigError(f"scenario key{'s' if len(keys) > 1 else ''} "
+                          f"{', '.join(f'{k} = {sc[k]!r}' for k in keys)} (the plant the gains are designed for): "
+                          f"{exc}; other values, or controller.gains (a gains file for this plant), can run") from None
 
 
 MIN_CART_RANGE_M = 1.5  # the paper's runs reach about 0.95 m
