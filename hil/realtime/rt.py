@@ -17,8 +17,6 @@ import sys
 import time
 from typing import Any, Iterator, Sequence
 
-import numpy as np
-
 SWITCH_INTERVAL_S = 5e-5
 LATE_S = 0.5e-3  # a tick later than this is a deadline miss (metrics.json: deadline_misses, late_fraction_0p5ms)
 
@@ -37,6 +35,7 @@ def wait_until(deadline: float, spin_s: float) -> bool:
 
 def percentiles(name: str, values: Sequence[float]) -> dict[str, float | None]:
     """``{name}_p50_s``, ``{name}_p99_s`` and ``{name}_max_s`` of ``values`` (s); null (None) when empty."""
+    import numpy as np  # here: `run --help` imports this module (hil.cli.run) and must not pay for numpy
     v = np.asarray(values, dtype=float)
     if not v.size:
         return {f"{name}_p50_s": None, f"{name}_p99_s": None, f"{name}_max_s": None}
@@ -48,6 +47,8 @@ def lateness_metrics(lateness: Sequence[float]) -> dict[str, Any]:
     """The metrics.json keys of a paced loop's lateness (wall clock minus schedule time at each tick, s):
     ``deadline_misses`` (ticks later than LATE_S), ``late_fraction_0p5ms`` (their share) and the lateness
     percentiles. Every key is written: with no tick, 0 misses and null for the others."""
+    import numpy as np  # as in percentiles
+
     late = np.asarray(lateness, dtype=float)
     return {
         "deadline_misses": int(np.sum(late > LATE_S)),
