@@ -10,10 +10,12 @@ import can
 
 from bus.channel import NODES, Delivery
 from bus.errors import BusError
-from bus.timing import frame_bits
+from bus.timing import fd_frame_time_s, frame_bits
 
-#: Classical CAN (ISO 11898-1) runs at most 1 Mbit/s.
+#: Classical CAN (ISO 11898-1) runs at most 1 Mbit/s (and so does a CAN FD frame's arbitration phase).
 MAX_CLASSICAL_BITRATE = 1_000_000
+#: The fastest CAN FD data phase of ISO 11898-2:2016 transceivers (SIC), bit/s.
+MAX_FD_DATA_BITRATE = 8_000_000
 #: Interfaces without a wire, where the bitrate is only a number (the lockstep channel model's "ideal rig").
 UNLIMITED_INTERFACES = frozenset({"virtual"})
 #: Interfaces that carry frames over the network stack, with no bitrate of their own.
@@ -46,13 +48,15 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kwargs:
         Bit/s, passed to the interface when given (interfaces such as socketcan take it from the OS); at most
         1 Mbit/s except on ``virtual``.
     kwargs
-        Further interface options.
+        Further interface options: ``fd=True`` opens a CAN FD bus (socketcan, udp_multicast, pcan, kvaser, ...;
+        python-can's ``virtual`` carries FD frames either way), ``data_bitrate`` its data phase (at most
+        8 Mbit/s on a real interface).
 
     Raises
     ------
     BusError
-        Unknown interface, a bitrate above 1 Mbit/s on a real interface or one the interface refuses, a
-        missing device or driver.
+        Unknown interface, a bitrate above 1 Mbit/s (data phase: 8 Mbit/s) on a real interface or one the
+        interface refuses, a missing device or driver.
     """
     known = known_interfaces()
     if interface not in known:
@@ -62,6 +66,10 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kwargs:
     if bitrate is not None and bitrate > MAX_CLASSICAL_BITRATE and interface not in UNLIMITED_INTERFACES:
         raise BusError(f"CAN interface '{interface}' channel '{channel}': bitrate {bitrate} bit/s is above the "
                        f"classical CAN maximum of 1 Mbit/s")
+    data_bitrate = kwargs.get("data_bitrate")
+    if data_bitrate is not None and data_bitrate > MAX_FD_DATA_BITRATE and interface not in UNLIMITED_INTERFACES:
+        raise BusError(f"CAN interface '{interface}' channel '{channel}': data bitrate {data_bitrate} bit/s is "
+                       f"above the CAN FD transceivers' 8 Mbit/s")
     options = dict(kwargs)
     if bitrate is not None:
         options["bitrate"] = bitrate
@@ -134,6 +142,10 @@ class RealtimeLink:
         As :func:`open_bus`, for both nodes' buses.
     expiry_s
         Time after which an undelivered frame counts as lost, s.
+    fd, data_bitrate
+        CAN FD: the buses are opened with ``fd=True`` (and the data bit rate where the interface has a bit rate
+        of its own), every frame sent is an FD frame with bit rate switch, and the bus load counts each frame's
+        two phases at ``bitrate`` and ``data_bitrate``.
     """
 
     polls = True  # deliveries are not known in advance: the master polls at every event
@@ -141,7 +153,8 @@ class RealtimeLink:
     log_foreign: frozenset = frozenset()
 
     def __init__(self, interface: str, channel: str, bitrate: int | None = None, *,
-                 expiry_s: float = 1.0, **options: Any) -> None:
+                 expiry_s: float = 1.0, fd: bool = False, data_bitrate: int | None = None,
+                 **options: Any) -> None:
         if isinstance(expiry_s, bool) or not isinstance(expiry_s, (int, float)) or not (
                 math.isfinite(expiry_s) and expiry_s > 0):
             raise BusError(f"expiry_s must be a positive finite time, got {expiry_s!r}")
@@ -150,13 +163,19 @@ class RealtimeLink:
         self.expiry_s = float(expiry_s)
         self._buses: dict[str, can.BusABC] = {}
         self._closed = False
+        self.fd = bool(fd)
+        if self.fd:
+            options["fd"] = True
+            if bitrate is not None and data_bitrate is not None:
+                options["data_bitrate"] = data_bitrate
         try:
             for node in NODES:
                 self._buses[node] = open_bus(interface, channel, bitrate, **options)
         except BaseException:
             self.shutdown()
             raise
-        self.channel = _RealtimeStats(bitrate or 1_000_000)
+        nominal = bitrate or 1_000_000
+        self.channel = _RealtimeStats(nominal, (data_bitrate or nominal) if self.fd else None)
         self._sent: dict[tuple[int, bytes], deque[_Sent]] = {}
         self._in_flight: deque[tuple[_Sent, tuple[int, bytes]]] = deque()  # in send order, for the expiry
         self._log: Any = None
@@ -206,6 +225,8 @@ class RealtimeLink:
             fifo = self._sent[key] = deque()
         fifo.append(entry)
         self._in_flight.append((entry, key))
+        if self.fd:
+            msg.is_fd = msg.bitrate_switch = True
         self._buses[node].send(msg)
         self.channel.frames_sent += 1
         if self._log is not None and node == self._log_node:
@@ -268,7 +289,7 @@ class RealtimeLink:
                         self._log.on_message_received(msg)
                     continue
                 latency = msg.timestamp - sent.t
-                stats.on_frame(latency, frame_bits(msg.arbitration_id, bytes(msg.data)))
+                stats.on_frame(latency, msg.arbitration_id, bytes(msg.data))
                 if out is None:
                     continue
                 out.append(self._delivery(msg, sent.sender, node, t - latency, latency))
@@ -309,15 +330,19 @@ class _RealtimeStats:
     frames_corrupted = 0  # not observable here: a corrupted frame shows as one the receiver rejects
     retransmissions = 0  # done by the controllers, invisible to python-can
 
-    def __init__(self, bitrate: int) -> None:
+    def __init__(self, bitrate: int, data_bitrate: int | None = None) -> None:
         self._bit_s = 1.0 / bitrate
+        self._bitrate, self._data_bitrate = bitrate, data_bitrate  # data_bitrate: CAN FD frames
         self.frames_sent = 0
         self.frames_delivered = 0
         self.frames_dropped = 0
         self.busy_time_s = 0.0
         self.latencies: list[float] = []
 
-    def on_frame(self, latency: float, bits: int) -> None:
+    def on_frame(self, latency: float, can_id: int, data: bytes) -> None:
         self.frames_delivered += 1
-        self.busy_time_s += bits * self._bit_s
+        if self._data_bitrate is None:
+            self.busy_time_s += frame_bits(can_id, data) * self._bit_s
+        else:
+            self.busy_time_s += fd_frame_time_s(can_id, data, self._bitrate, self._data_bitrate)
         self.latencies.append(latency)

@@ -20,8 +20,12 @@ the bit position, the sender and the failed attempt's length) are written to BLF
 those fields filled in (python-can's own writer leaves them 0): the CAN-Core error code (bit, form, stuff, ...)
 and direction (TX for the logging node's own frame, RX for a frame it received, TX NAK for an ACK error) in
 ``ecc`` and ``flagsExt``, the bit position counted from SOF in ``position``, the attempt's time from SOF to the
-end of the error frame in ``frameLengthInNs``, and the ID, DLC and data of the frame in error. ASC has no
-such fields: an error frame is the plain ``ErrorFrame`` line.
+end of the error frame in ``frameLengthInNs``, and the ID, DLC and data of the frame in error (of a CAN FD
+frame its DLC code and first 8 bytes: CAN_ERROR_EXT holds no more). ASC has no such fields: an error frame is
+the plain ``ErrorFrame`` line.
+
+CAN FD frames (``is_fd``) are written as python-can writes them: BLF CAN_FD_MESSAGE_64 objects, ASC ``CANFD``
+lines (bit rate switch, ESI, DLC code and length), MF4 data frames with EDL, BRS and ESI set.
 
 MF4 (ASAM MDF 4.10, python-can's MF4Writer over asammdf): frames in the standard bus-logging groups
 (CAN_DataFrame, CAN_ErrorFrame, CAN_RemoteFrame), times in seconds from the header's start time, which is the
@@ -44,6 +48,7 @@ from can.io import mf4 as _mf4
 from bus import pycan
 from bus.channel import STATE_NAMES, BusStateChange
 from bus.errors import BusError
+from bus.timing import fd_dlc
 
 SUFFIXES = (".blf", ".asc", ".mf4")
 
@@ -199,12 +204,15 @@ _RX_NAK, _TX_NAK, _RX, _TX = range(4)
 
 def error_ext_fields(msg: can.Message) -> tuple[int, int, int, int]:
     """``(ecc, position, frame length in ns, flagsExt)`` of a BLF CAN_ERROR_EXT for an error frame that carries
-    ``error_code``, ``error_position``, ``attempt_bits`` and ``bitrate`` (a :class:`bus.channel.ErrorFrame`)."""
+    ``error_code``, ``error_position``, ``attempt_bits`` and ``bitrate`` (a :class:`bus.channel.ErrorFrame`; a
+    CAN FD one also carries its duration, ``attempt_s``)."""
     code = _CORE_CODE.get(msg.error_code, 3)
     direction = _RX if msg.is_rx else (_TX_NAK if msg.error_code == 7 else _TX)
     ecc = code | direction << 6
     ext = (0x20 if msg.is_rx else 0) | code << 6 | direction << 12
-    length_ns = min(round(msg.attempt_bits * 1e9 / msg.bitrate), 0xFFFFFFFF)
+    attempt_s = getattr(msg, "attempt_s", None)
+    length_ns = min(round(msg.attempt_bits * 1e9 / msg.bitrate if attempt_s is None else attempt_s * 1e9),
+                    0xFFFFFFFF)
     return ecc, min(msg.error_position, 255), length_ns, ext
 
 
@@ -237,8 +245,9 @@ class _BlfWriter(can.BLFWriter):
         ecc, position, length_ns, ext = error_ext_fields(msg)
         channel = self.channel if msg.channel is None else msg.channel + 1
         arb_id = msg.arbitration_id | (0x80000000 if msg.is_extended_id else 0)
-        body = _CAN_ERROR_EXT.pack(channel, 0, _ERROR_EXT_VALID, ecc, position, msg.dlc & 0xF, length_ns, arb_id,
-                                   ext, bytes(msg.data))
+        dlc = fd_dlc(msg.dlc) if msg.is_fd else msg.dlc & 0xF  # an FD frame's DLC code; its first 8 bytes
+        body = _CAN_ERROR_EXT.pack(channel, 0, _ERROR_EXT_VALID, ecc, position, dlc, length_ns, arb_id,
+                                   ext, bytes(msg.data[:8]))
         self._add_object(BLF_CAN_ERROR_EXT, body, msg.timestamp)
 
     def add_driver_error(self, msg: BusStateChange) -> None:

@@ -73,7 +73,7 @@ from can.interfaces.virtual import channels_lock as virtual_channels_lock
 
 from bus import fast
 from bus.errors import BusError, ConfigError
-from bus.timing import IFS_BITS, TAIL_BITS, _stuff_bits, frame_bits
+from bus.timing import FD_LENGTHS, IFS_BITS, TAIL_BITS, _fd_wire, _stuff_bits, fd_phase_bits, frame_bits
 
 #: Failed attempts drawn when a frame is submitted: from TEC 0, the 32nd error puts its node bus-off.
 MAX_ATTEMPTS = 32
@@ -141,6 +141,11 @@ class ChannelConfig:
         Probability a delivered frame has one payload bit flipped.
     seed
         Seed of the channel's random generator.
+    fd
+        CAN FD: every frame is sent as an FD frame with bit rate switch (its ESI bit says whether the
+        transmitter is error passive when the attempt starts), timed by :func:`bus.timing.fd_phase_bits`.
+    data_bitrate
+        The FD data phase's bit rate, bit/s (with ``fd``; as ``bitrate``, any positive rate).
     """
 
     bitrate: int = 1_000_000
@@ -152,6 +157,8 @@ class ChannelConfig:
     bit_error_rate: float = 0.0
     payload_fault_rate: float = 0.0
     seed: int = 0
+    fd: bool = False
+    data_bitrate: int = 4_000_000
 
     def __post_init__(self) -> None:
         if isinstance(self.bitrate, bool) or not isinstance(self.bitrate, int) or self.bitrate <= 0:
@@ -167,6 +174,10 @@ class ChannelConfig:
             raise ConfigError(f"burst_length must be an integer >= 1, got {self.burst_length!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ConfigError(f"seed must be an integer, got {self.seed!r}")
+        if not isinstance(self.fd, bool):
+            raise ConfigError(f"fd must be true or false, got {self.fd!r}")
+        if isinstance(self.data_bitrate, bool) or not isinstance(self.data_bitrate, int) or self.data_bitrate <= 0:
+            raise ConfigError(f"data_bitrate must be a positive integer (bit/s), got {self.data_bitrate!r}")
 
 
 @dataclass(slots=True)
@@ -195,15 +206,17 @@ def _c_stuff_bits() -> Any:
     return mod.stuff_bits if mod is not None else None
 
 
-def data_frame(can_id: int, data: bytes, timestamp: float, *, is_rx: bool = False) -> can.Message:
-    """A classical base-format data frame, the Message ``can.Message(...)`` would build, without its argument
-    checks (a third of the cost: the rig builds two or three per millisecond). For frames that are valid by
-    construction only: an 11-bit ID and at most 8 bytes, as the codec's frames are."""
+def data_frame(can_id: int, data: bytes, timestamp: float, *, is_rx: bool = False, fd: bool = False) -> can.Message:
+    """A base-format data frame, the Message ``can.Message(...)`` would build, without its argument checks (a
+    third of the cost: the rig builds two or three per millisecond); ``fd``: a CAN FD frame with bit rate
+    switch. For frames that are valid by construction only: an 11-bit ID and at most 8 bytes (FD: a CAN FD
+    length), as the codec's frames are."""
     m = _new_object(can.Message)
     m.timestamp = timestamp
     m.arbitration_id = can_id
-    m.is_extended_id = m.is_remote_frame = m.is_error_frame = m.is_fd = False
-    m.bitrate_switch = m.error_state_indicator = False
+    m.is_extended_id = m.is_remote_frame = m.is_error_frame = False
+    m.is_fd = m.bitrate_switch = fd
+    m.error_state_indicator = False
     m.is_rx = is_rx
     m.channel = None
     m.dlc = len(data)
@@ -246,9 +259,12 @@ class ErrorFrame(can.Message):
         Bits the failed attempt occupied the bus, from SOF to the end of the error frame's IFS.
     bitrate
         Bus bitrate, bit/s (to turn bits into time).
+    attempt_s
+        CAN FD: the failed attempt's duration, s (its bits before the error may be at the data bit rate); None
+        for a classical frame (``attempt_bits / bitrate``).
     """
 
-    __slots__ = ("error_code", "error_position", "sender", "attempt_bits", "bitrate")
+    __slots__ = ("error_code", "error_position", "sender", "attempt_bits", "bitrate", "attempt_s")
 
     @property
     def error_name(self) -> str:
@@ -257,11 +273,12 @@ class ErrorFrame(can.Message):
 
 
 def _error_frame(t: float, msg: can.Message, *, code: int, position: int, sender: str, is_rx: bool,
-                 attempt_bits: int, bitrate: int) -> ErrorFrame:
+                 attempt_bits: int, bitrate: int, attempt_s: float | None = None) -> ErrorFrame:
     e = _new_object(ErrorFrame)
     e.timestamp = t
     e.arbitration_id = msg.arbitration_id
-    e.is_remote_frame = e.is_fd = e.bitrate_switch = e.error_state_indicator = False
+    e.is_remote_frame = e.error_state_indicator = False
+    e.is_fd = e.bitrate_switch = msg.is_fd
     e.is_extended_id = msg.is_extended_id
     e.is_error_frame = True
     e.is_rx = is_rx
@@ -269,7 +286,7 @@ def _error_frame(t: float, msg: can.Message, *, code: int, position: int, sender
     e.dlc = msg.dlc
     e.data = bytearray(msg.data)
     e.error_code, e.error_position, e.sender = code, position, sender
-    e.attempt_bits, e.bitrate = attempt_bits, bitrate
+    e.attempt_bits, e.bitrate, e.attempt_s = attempt_bits, bitrate, attempt_s
     return e
 
 
@@ -283,10 +300,13 @@ class _Frame:
     """A submitted frame with its pre-drawn fate."""
 
     __slots__ = ("msg", "sender", "t", "key", "bits", "errors", "more", "dropped", "fault_bit", "delay",
-                 "attempt")
+                 "attempt", "arb", "fast", "esi")
 
     def __init__(self, msg: can.Message, sender: str, t: float, key: int, bits: int) -> None:
         self.msg, self.sender, self.t, self.key, self.bits = msg, sender, t, key, bits
+        # CAN FD: bits up to BRS (stuff bits included) and bits of the data phase; 0 for a classical frame
+        self.arb = self.fast = 0
+        self.esi = False  # the ESI bit its timing counts (the transmitter error passive)
         self.errors: tuple[int, ...] = ()
         self.more = False  # every drawn attempt failed: the next ones are still to be drawn
         self.dropped = False
@@ -352,7 +372,7 @@ class Channel:
                  "_burst_left", "_bits_cache", "_c_stuff", "_p_attempt", "_fate", "_draws", "_jitter_only", "_random",
                  "_latency", "_jitter", "_ber", "_ifs_s", "_next_time", "_journal", "frames_sent",
                  "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions", "busy_time_s",
-                 "latencies", "latency_max_s", "__dict__")
+                 "latencies", "latency_max_s", "_fd", "_data_bit_s", "__dict__")
 
     def __init__(self, config: ChannelConfig | None = None, *, log: Any = None,
                  nodes: tuple[str, ...] = NODES) -> None:
@@ -363,6 +383,8 @@ class Channel:
         self._log_batch = LOG_BATCH
         self._rng = random.Random(config.seed)
         self._bit_s = 1.0 / config.bitrate
+        self._fd = config.fd
+        self._data_bit_s = 1.0 / config.data_bitrate
         self._node = {n: _Node(n) for n in self.nodes}
         self._node_list = tuple(self._node.values())
         for nd in self._node_list:
@@ -436,7 +458,12 @@ class Channel:
         self._seq = seq = self._seq + 1
         can_id, data = msg.arbitration_id, msg.data
         n = len(data)
-        if msg.is_extended_id or not (0 <= can_id <= 0x7FF and n <= 8):
+        if self._fd:
+            if msg.is_extended_id:
+                raise BusError(f"CAN FD frames with an extended identifier are not modelled, got {can_id:#x}")
+            msg.is_fd = msg.bitrate_switch = True
+            bits, fd_arb, fast = self._fd_bits(can_id, data, False)
+        elif msg.is_extended_id or not (0 <= can_id <= 0x7FF and n <= 8):
             bits = frame_bits(can_id, data, extended=msg.is_extended_id)  # raises the BusError that names the field
         elif self._c_stuff is not None:  # frame_bits, its argument check and sum inline; stuff bits in C
             bits = 34 + 8 * n + self._c_stuff(can_id, data) + TAIL_BITS + IFS_BITS
@@ -449,6 +476,8 @@ class Channel:
         # then by its 18 extension bits), then first submitted
         arb = ((can_id >> 18) << 20 | 0xC0000 | can_id & 0x3FFFF) if msg.is_extended_id else can_id << 20
         f = _Frame(msg, sender, t, (arb << 40) | seq, bits)
+        if self._fd:
+            f.arb, f.fast = fd_arb, fast
         # the frame's fate, drawn in a fixed order
         if self._jitter_only:  # the block below for jitter alone: one draw
             f.delay = self._latency + self._random() * self._jitter
@@ -480,6 +509,37 @@ class Channel:
         heapq.heappush(node.heap, (f.key, f))
         node.t_last = t
         self._pending += 1
+
+    def _fd_bits(self, can_id: int, data: bytes, esi: bool) -> tuple[int, int, int]:
+        """(bits with the IFS, bits through BRS, data-phase bits) of an FD frame (:func:`bus.timing._fd_wire`),
+        cached by payload as the classical counts are."""
+        key = (can_id, bytes(data), esi)
+        wire = self._bits_cache.get(key)
+        if wire is None:
+            if not (0 <= can_id <= 0x7FF and len(data) in FD_LENGTHS):
+                fd_phase_bits(can_id, data)  # raises the BusError that names the field
+            if len(self._bits_cache) >= 4096:
+                self._bits_cache.clear()
+            wire = self._bits_cache[key] = _fd_wire(can_id, data, True, esi)
+        return wire
+
+    def _fd_esi(self, f: _Frame, esi: bool) -> None:
+        """Time ``f`` with the ESI bit ``esi`` (the transmitter's state when an attempt starts): the bit takes
+        part in the stuffing. A drawn error past the frame's new end moves to its last bit."""
+        f.bits, f.arb, f.fast = self._fd_bits(f.msg.arbitration_id, f.msg.data, esi)
+        f.esi = esi
+        wire = f.bits - IFS_BITS
+        f.errors = tuple(k if k <= wire else wire for k in f.errors)
+
+    def _fd_time(self, f: _Frame, k: int) -> float:
+        """Time from the start of FD frame ``f`` to the end of its bit ``k`` (1-based): bits through BRS at the
+        nominal rate, then the data phase (through the CRC delimiter) at the data rate, then nominal again."""
+        arb, fast = f.arb, f.fast
+        if k <= arb:
+            return k * self._bit_s
+        if k <= arb + fast:
+            return arb * self._bit_s + (k - arb) * self._data_bit_s
+        return (k - fast) * self._bit_s + fast * self._data_bit_s
 
     def _draw_errors(self, rng: random.Random, wire_bits: int, hit: bool = False) -> tuple[int, ...]:
         """First errored bit of each failed attempt before the first clean one, at most :data:`MAX_ATTEMPTS`
@@ -605,6 +665,8 @@ class Channel:
             if self._n_off:
                 self._runs_until(start, commit)
             f = win.heap[0][1]
+            if f.fast and (win.state == ERROR_PASSIVE) is not f.esi:
+                self._fd_esi(f, not f.esi)
             if f.errors or self._n_off or not win.others:  # this attempt may fail (most frames have no errors)
                 k, ack_slot, receivers = self._outcome(f, win)
                 if k:
@@ -669,7 +731,7 @@ class Channel:
         self._pending -= 1
         if not commit:
             self._journal.append((tx, entry))
-        on_bus = f.bits * bit_s
+        on_bus = f.bits * bit_s if not f.fast else self._fd_time(f, f.bits)
         end = start + on_bus
         eof = end - self._ifs_s
         self._free_at = end
@@ -684,7 +746,8 @@ class Channel:
             self.busy_time_s += on_bus
             if self.log is not None and tx.name == self._log_node:
                 self._log_seq = seq = self._log_seq + 1  # _next_log_seq(), inline
-                self._log_events.append((eof, seq, data_frame(f.msg.arbitration_id, f.msg.data, eof)))
+                self._log_events.append((eof, seq, data_frame(f.msg.arbitration_id, f.msg.data, eof,
+                                                              fd=f.msg.is_fd)))
         if f.dropped:
             if commit:
                 self.frames_dropped += 1
@@ -711,8 +774,12 @@ class Channel:
                 active_rx = True
                 break
         bits = k + ERROR_FRAME_BITS + (ERROR_FLAG_BITS if passive and active_rx else 0)
-        end = start + bits * bit_s
-        t_err = start + k * bit_s
+        if f.fast:  # the bits up to the error at the frame's rates, the error frame at the nominal rate
+            t_err = start + self._fd_time(f, k)
+            end = t_err + (bits - k) * bit_s
+        else:
+            end = start + bits * bit_s
+            t_err = start + k * bit_s
         self._free_at = end
         ack = k == ack_slot
         tec = tx.tec if (ack and passive and not active_rx) else tx.tec + 8
@@ -743,11 +810,12 @@ class Channel:
                 code, p = FORM_ERROR, max(k + 1, stuffed + 1)
                 if p == ack_slot:
                     p += 1
-            pos, t_log, is_rx = p - 1, start + p * bit_s, True
+            pos, t_log, is_rx = p - 1, (t_err + (p - k) * bit_s) if f.fast else start + p * bit_s, True
         else:
             return
         err = _error_frame(t_log, f.msg, code=code, position=pos, sender=f.sender, is_rx=is_rx,
-                           attempt_bits=bits, bitrate=self.config.bitrate)
+                           attempt_bits=bits, bitrate=self.config.bitrate,
+                           attempt_s=(end - start) if f.fast else None)
         self._log_events.append((t_log, self._next_log_seq(), err))
 
     def _deliver(self, f: _Frame, receivers: Any) -> None:
@@ -763,7 +831,7 @@ class Channel:
                 msg = f.msg
                 msg.timestamp, msg.is_rx, msg.data = t_node, True, data
             else:
-                msg = data_frame(f.msg.arbitration_id, data, t_node, is_rx=True)
+                msg = data_frame(f.msg.arbitration_id, data, t_node, is_rx=True, fd=f.msg.is_fd)
             d = _new_object(Delivery)  # Delivery(msg, f.sender, rx.name, f.t, t_node - f.t), without the call
             d.msg, d.sender, d.receiver, d.t_submit, d.latency = msg, f.sender, rx.name, f.t, t_node - f.t
             self._seq = seq = self._seq + 1

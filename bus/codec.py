@@ -35,9 +35,11 @@ from pathlib import Path
 
 import cantools
 import cantools.database
+from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
+from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
 
 from bus import fast
-from bus.dbc import DATA_ID_ATTRIBUTE, DATA_ID_MODE_ATTRIBUTE, default_dbc_path, load_database
+from bus.dbc import DATA_ID_ATTRIBUTE, DATA_ID_MODE_ATTRIBUTE, REQUIRED, default_dbc_path, load_database
 from bus.errors import BusError, ConfigError
 
 # E2E_P01CheckStatusType, with AUTOSAR's values
@@ -190,6 +192,8 @@ class CodecConfig:
         (and after WRONGSEQUENCE); 0 (the default) reports only the frame that starts it.
     dbc_path
         DBC file; ``None`` for the packaged ``bus/cartpole.dbc``.
+    fd
+        The frames are CAN FD frames (bit rate switch on): the run's DBC says so (:func:`effective_database`).
     """
 
     encoder_cpr: int = 4096
@@ -199,6 +203,7 @@ class CodecConfig:
     max_no_new_or_repeated_data: int = E2E_P01_MAXCOUNTER
     sync_counter_init: int = 0
     dbc_path: str | None = None
+    fd: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.encoder_cpr, bool) or not isinstance(self.encoder_cpr, int) or self.encoder_cpr < 1:
@@ -214,6 +219,8 @@ class CodecConfig:
                 raise ConfigError(f"{name} must be an integer in [0, 14], got {value!r}")
         if self.dbc_path is not None and not isinstance(self.dbc_path, str):
             raise ConfigError(f"dbc_path must be a string or None, got {self.dbc_path!r}")
+        if not isinstance(self.fd, bool):
+            raise ConfigError(f"fd must be true or false, got {self.fd!r}")
 
 
 @dataclass(frozen=True)
@@ -669,6 +676,8 @@ class StatusRx(P01Receiver):
         return status
 
 
+#: The network attribute that tells DBC tools (and cantools' writer) that a bus is CAN FD.
+BUS_TYPE_ATTRIBUTE = "BusType"
 #: Signals whose scale the codec takes from its configuration instead of the DBC, by message.
 CONFIGURED_SIGNALS: dict[str, tuple[str, ...]] = {
     "EncoderAngle": ("PhiAngle", "CartPosition"),
@@ -681,7 +690,9 @@ def effective_database(cfg: CodecConfig | None = None) -> "cantools.database.Dat
 
     The codec keeps each signal's raw-count range from the DBC and applies ``cfg``'s scale (PhiAngle
     ``2*pi/encoder_cpr``, CartPosition ``cart_lsb_m``, Force ``force_lsb_n``), so the packaged DBC decodes a
-    log correctly only at the default scales; this database decodes it at any.
+    log correctly only at the default scales; this database decodes it at any. With ``cfg.fd`` the database is
+    a CAN FD one (network attribute ``BusType`` "CAN FD") and every rig message an FD frame with bit rate switch
+    (cantools writes ``VFrameFormat`` StandardCAN_FD and ``CANFD_BRS`` 1 for them).
 
     Parameters
     ----------
@@ -704,7 +715,21 @@ def effective_database(cfg: CodecConfig | None = None) -> "cantools.database.Dat
             sig.scale, sig.offset = eff.scale, eff.offset
             sig.minimum, sig.maximum = eff.minimum, eff.maximum
         msg.refresh()
+    if cfg.fd:
+        _mark_fd(db)
     return db
+
+
+def _mark_fd(db: "cantools.database.Database") -> None:
+    """Make ``db`` a CAN FD database whose rig messages are FD frames (see :func:`effective_database`)."""
+    definitions, attributes = db.dbc.attribute_definitions, db.dbc.attributes
+    bus_type = definitions.get(BUS_TYPE_ATTRIBUTE)
+    if bus_type is None:
+        bus_type = definitions[BUS_TYPE_ATTRIBUTE] = DbcAttributeDefinition(
+            BUS_TYPE_ATTRIBUTE, default_value="CAN", kind=None, type_name="STRING")
+    attributes[BUS_TYPE_ATTRIBUTE] = DbcAttribute("CAN FD", bus_type)
+    for name in REQUIRED:
+        db.get_message_by_name(name).is_fd = True
 
 
 def write_effective_dbc(cfg: CodecConfig | None, path: str | Path) -> Path:

@@ -349,12 +349,20 @@ def fd_phase_bits(can_id: int, data: bytes, *, brs: bool = True, esi: bool = Fal
 
 
 def _fd_phases(can_id: int, data: bytes, brs: bool, esi: bool, ifs: bool) -> tuple[int, int]:
+    total, _, fast = _fd_wire(can_id, data, brs, esi)
+    nominal = total - fast - (0 if ifs else IFS_BITS)
+    return (nominal + fast, 0) if not brs else (nominal, fast)
+
+
+def _fd_wire(can_id: int, data: bytes, brs: bool, esi: bool) -> tuple[int, int, int]:
+    """(all bits with the IFS, bits from SOF through BRS with their stuff bits, bits of the data phase) of an FD
+    frame, without argument checks."""
     n = len(data)
     before_brs, stuffs = _fd_stuff_bits(can_id, data, brs, esi)
-    crc_field = FD_CRC17_FIELD_BITS if n <= 16 else FD_CRC21_FIELD_BITS
-    nominal = FD_ARBITRATION_BITS + before_brs + FD_FOOTER_BITS + (IFS_BITS if ifs else 0)
-    fast = FD_CONTROL_DATA_BITS + 8 * n + stuffs - before_brs + crc_field
-    return (nominal + fast, 0) if not brs else (nominal, fast)
+    arb = FD_ARBITRATION_BITS + before_brs
+    fast = FD_CONTROL_DATA_BITS + 8 * n + stuffs - before_brs + (
+        FD_CRC17_FIELD_BITS if n <= 16 else FD_CRC21_FIELD_BITS)
+    return arb + fast + FD_FOOTER_BITS + IFS_BITS, arb, fast
 
 
 def fd_frame_bits(can_id: int, data: bytes, *, brs: bool = True, esi: bool = False, ifs: bool = True) -> int:

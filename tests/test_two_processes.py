@@ -47,18 +47,19 @@ def _node(side: str, port: int, out, *extra: str) -> subprocess.Popen:
 
 
 @pytest.mark.slow  # two processes, each about 2.5 s in real time plus start-up
-@pytest.mark.parametrize("first", ["plant", "controller"])
-def test_two_processes_over_udp_multicast(tmp_path, first):
+@pytest.mark.parametrize("first, fd", [("plant", False), ("controller", False), ("plant", True)])
+def test_two_processes_over_udp_multicast(tmp_path, first, fd):
     port = _free_port()  # a port of its own: other rigs on this machine may use the default one
     if not _multicast_works(port):
         pytest.skip("no IP multicast on this machine's loopback (udp_multicast cannot connect two processes)")
     second = "controller" if first == "plant" else "plant"
-    procs = {first: _node(first, port, tmp_path / first)}
+    extra = ("--set", "bus.fd=true") if fd else ()
+    procs = {first: _node(first, port, tmp_path / first, *extra)}
     deadline = time.time() + 60
     while not (tmp_path / first / "scenario.toml").exists() and time.time() < deadline:
         time.sleep(0.05)
     time.sleep(0.5)  # the first one is up and waiting for the other
-    procs[second] = _node(second, port, tmp_path / second)
+    procs[second] = _node(second, port, tmp_path / second, *extra)
     outs = {side: p.communicate(timeout=120) for side, p in procs.items()}
     for side, p in procs.items():  # 0, or 1: an expectation failed (the verdict, judged last)
         assert p.returncode in (0, 1), f"{side}: {outs[side][0][-2000:]} {outs[side][1][-2000:]}"
@@ -80,6 +81,8 @@ def test_two_processes_over_udp_multicast(tmp_path, first):
     assert tx[0]["PhiAngle"] == pytest.approx(math.pi / 9, abs=2 * math.pi / 4096)  # held at the start
     assert max(abs(d["Force"]) for d in rx) > 10.0
     assert frames[0].timestamp > 1e9  # Unix time: the two nodes' logs line up
+    assert all(f.is_fd == fd and f.bitrate_switch == fd for f in frames)  # FD frames both ways
+    assert all(m.is_fd == fd for m in db.messages)
 
     # the verdict last: only it depends on the loops keeping time
     if any(p.returncode == 1 for p in procs.values()):  # an expectation failed: was it the host's doing?

@@ -64,7 +64,11 @@ def bus_args(sc: Scenario) -> tuple[str, str, int | None, dict[str, Any]]:
     """(interface, channel, bitrate, options) of the scenario's python-can bus."""
     interface = sc["bus.interface"]
     bitrate = None if interface in NO_BITRATE_INTERFACES else sc["bus.bitrate"]
-    options = {"port": sc["bus.port"]} if interface == "udp_multicast" else {}
+    options: dict[str, Any] = {"port": sc["bus.port"]} if interface == "udp_multicast" else {}
+    if sc["bus.fd"]:  # an FD bus (udp_multicast and socketcan: fd=True); the data phase where there is a bit rate
+        options["fd"] = True
+        if bitrate is not None:
+            options["data_bitrate"] = sc["bus.data_bitrate"]
     return interface, sc["bus.channel"] or default_channel(interface), bitrate, options
 
 
@@ -88,6 +92,7 @@ class _Node:
     def __init__(self, side: str, sc: Scenario, bus: can.BusABC, out_dir: Path | None,
                  stop: threading.Event | None, own_ids: set[int]) -> None:
         self.side, self.sc, self.bus, self.stop, self.own_ids = side, sc, bus, stop, own_ids
+        self.fd = bool(sc["bus.fd"])
         self.out_dir = None if out_dir is None else Path(out_dir)
         self.log: LogWriterProcess | None = None
         self.rows: list[tuple[float, ...]] = []
@@ -113,7 +118,7 @@ class _Node:
             self.log.start(self.epoch0, shift=False)  # before the first frame is queued
 
     def send(self, can_id: int, data: bytes) -> None:
-        msg = data_frame(can_id, data, 0.0)
+        msg = data_frame(can_id, data, 0.0, fd=self.fd)
         self.bus.send(msg)
         self.sent += 1
         if self.log is not None:
@@ -136,7 +141,7 @@ class _Node:
     def give_up(self, what: str) -> None:
         interface, channel, _, options = bus_args(self.sc)
         where = f"bus.interface '{interface}' channel '{channel}'" + (
-            f" port {options['port']}" if options else "")
+            f" port {options['port']}" if "port" in options else "")
         raise HilError(f"{self.side} node: no valid {what} within run.wait_s = {self.sc['run.wait_s']:g} s on "
                        f"{where} (is the other side running on the same bus?)")
 

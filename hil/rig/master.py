@@ -484,6 +484,8 @@ def _realtime_link(sc: Scenario) -> Any:
                               f"(bus.interface '{sc['bus.interface']}', channel '{sc['bus.channel']}') the bus "
                               f"does its own timing and faults; leave bus.channel empty to inject them")
     interface, channel, bitrate, options = bus_args(sc)
+    if sc["bus.fd"]:  # the bus load's data phase, also where the interface has no bit rate of its own
+        options.setdefault("data_bitrate", sc["bus.data_bitrate"])
     return RealtimeLink(interface, channel, bitrate, **options)
 
 

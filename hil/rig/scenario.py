@@ -200,6 +200,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                        "run = the channel model on a private virtual bus"),
         "bitrate": Key(1_000_000, int, _in(10_000, 1_000_000_000, text="in [1e4, 1e9]"), "", "bus bit rate",
                        "bit/s"),
+        "fd": Key(False, bool, None, "", "CAN FD frames, the data phase at bus.data_bitrate (bit rate switch on; "
+                  "docs/bus.md)"),
+        "data_bitrate": Key(4_000_000, int, _in(10_000, 1_000_000_000, text="in [1e4, 1e9]"), "",
+                            "CAN FD data phase bit rate (bus.fd), at least bus.bitrate", "bit/s"),
         "port": Key(43113, int, _in(1, 65535), "",
                     "udp_multicast: UDP port (two rigs on one machine need different ports)"),
         "latency_s": Key(50e-6, float, _in(0.0, 1.0), "", "driver and processing delay", "s"),
@@ -482,6 +486,14 @@ def _check_consistency(v: dict[str, dict[str, Any]]) -> None:
         raise ConfigError(
             f"scenario key 'actuator.watchdog_s' ({act['watchdog_s']!r}) must exceed controller.period_s "
             f"({tc!r}) + bus.jitter_s ({jitter!r}): the driver would zero the force between commands")
+    if bus["fd"] and v["restbus"]["dbc"]:
+        raise ConfigError(
+            f"scenario key 'bus.fd' (true) with restbus.dbc ({v['restbus']['dbc']!r}): a restbus on a CAN FD bus "
+            f"is not modelled (the channel sends every frame as a base-format FD frame); leave one of them out")
+    if bus["fd"] and bus["data_bitrate"] < bus["bitrate"]:
+        raise ConfigError(
+            f"scenario key 'bus.data_bitrate' ({bus['data_bitrate']!r}) must be at least bus.bitrate "
+            f"({bus['bitrate']!r}): the data phase of a CAN FD frame is never slower than its arbitration")
     ratio = max(ts, tc) / min(ts, tc)
     if abs(ratio - round(ratio)) > 1e-6 * ratio:
         raise ConfigError(

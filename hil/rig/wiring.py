@@ -9,7 +9,7 @@ from bus.channel import ChannelConfig
 from bus.codec import CodecConfig, FrameLayout
 from bus.analysis import AnalysedMessage, response_times
 from bus.restbus import arbitration_key, check_collisions, load_plan, resolve_dbc
-from bus.timing import offered_load, worst_case_bits
+from bus.timing import fd_offered_load, offered_load, worst_case_bits
 from controller.cfirmware import CFirmware
 from controller.design import DesignConfig, cached_design, load_gains
 from controller.errors import DesignError
@@ -70,7 +70,8 @@ def codec_config(sc: Scenario) -> Any:
     cover what the run needs is refused here, before anything runs, rather than saturating silently.
     """
     cfg = CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
-                      force_lsb_n=sc["actuator.force_lsb_n"], max_counter_delta=sc["bus.max_counter_delta"])
+                      force_lsb_n=sc["actuator.force_lsb_n"], max_counter_delta=sc["bus.max_counter_delta"],
+                      fd=sc["bus.fd"])
     layout = FrameLayout.load(cfg)
     trip_phi, trip_x = sc["controller.trip_phi_rad"], sc["controller.trip_x_m"]
     needs = (
@@ -134,12 +135,17 @@ def channel_config(sc: Scenario, plan: Any = None) -> Any:
     """The channel model of a scenario; an overloaded bus is refused here, before anything runs.
 
     The load counts the rig's periodic frames (EncoderAngle every sensor period, ForceCommand every controller
-    period, the ControllerStatus heartbeat) and the restbus ``plan``'s at their worst-case length: above 100%
-    the transmit queues grow without bound. ``bus.allow_overload = true`` runs such a bus anyway.
+    period, the ControllerStatus heartbeat) and the restbus ``plan``'s at their worst-case length (CAN FD frames
+    at their two bit rates): above 100% the transmit queues grow without bound. ``bus.allow_overload = true``
+    runs such a bus anyway.
     """
     status_s = status_period_s()
     frames = [(dlc, 1.0 / period) for _, _, dlc, period in rig_messages(sc)]
-    worst, least = offered_load(frames, sc["bus.bitrate"])
+    fd = sc["bus.fd"]
+    if fd:
+        worst, least = fd_offered_load(frames, sc["bus.bitrate"], sc["bus.data_bitrate"])
+    else:
+        worst, least = offered_load(frames, sc["bus.bitrate"])
     if plan is not None and plan.messages:
         rest = plan.offered_load(sc["bus.bitrate"])
         if worst + rest > 1.0 and not sc["bus.allow_overload"]:
@@ -149,15 +155,17 @@ def channel_config(sc: Scenario, plan: Any = None) -> Any:
                 f"({worst:.1%}) {worst + rest:.1%}; leave senders out (restbus.nodes, restbus.exclude), raise "
                 f"bus.bitrate, or set bus.allow_overload = true to run it anyway")
     if worst > 1.0 and not sc["bus.allow_overload"]:
+        rates = f" (data phase {sc['bus.data_bitrate']!r} bit/s)" if fd else ""
         raise ConfigError(
-            f"scenario key 'bus.bitrate' ({sc['bus.bitrate']!r}) overloads the bus: EncoderAngle every "
+            f"scenario key 'bus.bitrate' ({sc['bus.bitrate']!r}){rates} overloads the bus: EncoderAngle every "
             f"{sc['sensor.period_s'] * 1e3:g} ms, ForceCommand every {sc['controller.period_s'] * 1e3:g} ms and "
             f"ControllerStatus every {status_s * 1e3:g} ms need {worst:.1%} of it with worst-case stuffing "
             f"({least:.1%} without stuff bits); set bus.allow_overload = true to run it anyway")
     return ChannelConfig(bitrate=sc["bus.bitrate"], latency_s=sc["bus.latency_s"], jitter_s=sc["bus.jitter_s"],
                          drop_rate=sc["bus.drop_rate"], burst_drop_rate=sc["bus.burst_drop_rate"],
                          burst_length=sc["bus.burst_length"], bit_error_rate=sc["bus.bit_error_rate"],
-                         payload_fault_rate=sc["bus.payload_fault_rate"], seed=sc["run.seed"])
+                         payload_fault_rate=sc["bus.payload_fault_rate"], seed=sc["run.seed"],
+                         **({"fd": True, "data_bitrate": sc["bus.data_bitrate"]} if fd else {}))
 
 
 def make_ioboard(sc: Scenario) -> Any:
