@@ -41,6 +41,8 @@ from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttrib
 from bus import fast
 from bus.dbc import DATA_ID_ATTRIBUTE, DATA_ID_MODE_ATTRIBUTE, REQUIRED, default_dbc_path, load_database
 from bus.errors import BusError, ConfigError
+from bus.secoc import DATA_ID_ATTRIBUTE as SECOC_DATA_ID_ATTRIBUTE
+from bus.secoc import DEFAULT_DATA_IDS, secured_length
 
 # E2E_P01CheckStatusType, with AUTOSAR's values
 E2E_P01STATUS_OK = 0x00
@@ -194,6 +196,9 @@ class CodecConfig:
         DBC file; ``None`` for the packaged ``bus/cartpole.dbc``.
     fd
         The frames are CAN FD frames (bit rate switch on): the run's DBC says so (:func:`effective_database`).
+    secoc
+        The frames carry SecOC (bus.secoc): the run's DBC gives each message its secured length and its
+        ``SecOC_DataID``. The key is not part of this configuration.
     """
 
     encoder_cpr: int = 4096
@@ -204,6 +209,7 @@ class CodecConfig:
     sync_counter_init: int = 0
     dbc_path: str | None = None
     fd: bool = False
+    secoc: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.encoder_cpr, bool) or not isinstance(self.encoder_cpr, int) or self.encoder_cpr < 1:
@@ -219,8 +225,9 @@ class CodecConfig:
                 raise ConfigError(f"{name} must be an integer in [0, 14], got {value!r}")
         if self.dbc_path is not None and not isinstance(self.dbc_path, str):
             raise ConfigError(f"dbc_path must be a string or None, got {self.dbc_path!r}")
-        if not isinstance(self.fd, bool):
-            raise ConfigError(f"fd must be true or false, got {self.fd!r}")
+        for name in ("fd", "secoc"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -717,7 +724,39 @@ def effective_database(cfg: CodecConfig | None = None) -> "cantools.database.Dat
         msg.refresh()
     if cfg.fd:
         _mark_fd(db)
+    if cfg.secoc:
+        _mark_secoc(db)
     return db
+
+
+def secoc_data_ids(cfg: CodecConfig | None = None) -> dict[str, int]:
+    """Each rig message's SecOC data ID: the DBC's ``SecOC_DataID`` where it has one, else the rig's default
+    (:data:`bus.secoc.DEFAULT_DATA_IDS`)."""
+    db = load_database((CodecConfig() if cfg is None else cfg).dbc_path)
+    out = {}
+    for name in REQUIRED:
+        attr = (db.get_message_by_name(name).dbc.attributes or {}).get(SECOC_DATA_ID_ATTRIBUTE)
+        value = DEFAULT_DATA_IDS[name] if attr is None else attr.value
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 0xFFFF:
+            raise BusError(f"DBC message '{name}': {SECOC_DATA_ID_ATTRIBUTE} must be a 16-bit integer, got {value!r}")
+        out[name] = value
+    return out
+
+
+def _mark_secoc(db: "cantools.database.Database") -> None:
+    """Give the rig messages of ``db`` their secured length and their ``SecOC_DataID``."""
+    definitions = db.dbc.attribute_definitions
+    definition = definitions.get(SECOC_DATA_ID_ATTRIBUTE)
+    if definition is None:
+        definition = definitions[SECOC_DATA_ID_ATTRIBUTE] = DbcAttributeDefinition(
+            SECOC_DATA_ID_ATTRIBUTE, default_value=0, kind="BO_", type_name="INT", minimum=0, maximum=0xFFFF)
+    for name in REQUIRED:
+        msg = db.get_message_by_name(name)
+        attrs = msg.dbc.attributes
+        if SECOC_DATA_ID_ATTRIBUTE not in attrs:
+            attrs[SECOC_DATA_ID_ATTRIBUTE] = DbcAttribute(DEFAULT_DATA_IDS[name], definition)
+        msg.length = secured_length(msg.length)
+        msg.refresh()
 
 
 def _mark_fd(db: "cantools.database.Database") -> None:

@@ -19,7 +19,7 @@ from typing import Any, Callable
 from bus.codec import RX_STATUS_NAMES, CodecConfig, FrameLayout, MessageLayout, SignalLayout
 from controller import cbuild
 from controller.design import validate_gains
-from controller.errors import BuildError, FirmwareError
+from controller.errors import BuildError, ConfigError, FirmwareError
 from controller.firmware import ARM_PHI_RAD, ARM_X_M, TRIP_PHI_RAD, TRIP_X_M, Firmware, check_options
 from controller.laws import LAWS, OBSERVER_INITS, OBSERVERS, check_choice
 from controller.observers import Eso, Hoicd
@@ -194,7 +194,11 @@ class CFirmware:
                  timeout_s: float = 0.02, rearm_frames: int = 10, clock: Callable[[], float] | None = None,
                  status_period_s: float = 0.1, observer_init: str = "zero", cart_velocity: str = "auto",
                  trip_phi_rad: float = TRIP_PHI_RAD, trip_x_m: float = TRIP_X_M, arm_phi_rad: float = ARM_PHI_RAD,
-                 arm_x_m: float = ARM_X_M, precision: str = "double", library: Path | None = None) -> None:
+                 arm_x_m: float = ARM_X_M, precision: str = "double", library: Path | None = None,
+                 secoc: Any = None) -> None:
+        if secoc is not None:
+            raise ConfigError("scenario key 'controller.firmware' (the C firmware) does not implement SecOC: "
+                              "use controller.firmware = python with bus.secoc = true")
         check_options(law=law, observer=observer, observer_init=observer_init, cart_velocity=cart_velocity,
                       period_s=period_s, u_max=u_max, timeout_s=timeout_s, status_period_s=status_period_s,
                       trip_phi_rad=trip_phi_rad, trip_x_m=trip_x_m, arm_phi_rad=arm_phi_rad, arm_x_m=arm_x_m,

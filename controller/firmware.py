@@ -91,6 +91,9 @@ class Firmware:
     trip_phi_rad, trip_x_m : the trip envelope: a measured |phi| or |x| beyond it latches FAULT.
     arm_phi_rad, arm_x_m : the arm envelope (inside the trip envelope): arming, first or after SAFE, only
         while the measured |phi| and |x| are within it.
+    secoc : a :class:`bus.secoc.SecOCConfig`: every frame sent is secured, and an EncoderAngle frame that fails
+        authentication is refused before the E2E check (counted in ``secoc_status``; it breaks a run of good
+        frames and never refreshes the timeout, as a CRC failure).
     """
 
     # Slots: more than 30 instance attributes would leave CPython 3.11's shared-key instance dictionary (slower
@@ -101,14 +104,14 @@ class Firmware:
                  "_status_tx", "state", "phi_meas", "x_meas", "phi_dot_hat", "x_dot_hat", "u_cmd", "crc_errors",
                  "counter_errors", "length_errors", "timeouts", "tick_overruns", "frames_ok", "frames_rejected",
                  "nonfinite_faults", "trips", "trip_reason", "t_trip", "arm_refusals", "_t_valid", "_good_run",
-                 "_t_last_tick", "_t_status", "__dict__")
+                 "_t_last_tick", "_t_status", "_secure_rx", "_secure_force", "_secure_status", "__dict__")
 
     def __init__(self, gains: dict[str, Any], *, law: str = "integrated", observer: str = "hoicd",
                  period_s: float = 1e-3, codec: CodecConfig | None = None, u_max: float = 100.0,
                  timeout_s: float = 0.02, rearm_frames: int = 10, clock: Callable[[], float] | None = None,
                  status_period_s: float = 0.1, observer_init: str = "zero",
                  cart_velocity: str = "auto", trip_phi_rad: float = TRIP_PHI_RAD, trip_x_m: float = TRIP_X_M,
-                 arm_phi_rad: float = ARM_PHI_RAD, arm_x_m: float = ARM_X_M) -> None:
+                 arm_phi_rad: float = ARM_PHI_RAD, arm_x_m: float = ARM_X_M, secoc: Any = None) -> None:
         check_options(law=law, observer=observer, observer_init=observer_init, cart_velocity=cart_velocity,
                       period_s=period_s, u_max=u_max, timeout_s=timeout_s, status_period_s=status_period_s,
                       trip_phi_rad=trip_phi_rad, trip_x_m=trip_x_m, arm_phi_rad=arm_phi_rad, arm_x_m=arm_x_m,
@@ -147,11 +150,23 @@ class Firmware:
         self._good_run = 0
         self._t_last_tick: float | None = None
         self._t_status: float | None = None
+        self._secure_rx = self._secure_force = self._secure_status = None
+        if secoc is not None:
+            self._secure_rx = secoc.rx("EncoderAngle", layout.encoder_dlc)
+            self._secure_force = secoc.tx("ForceCommand", layout.force_dlc)
+            self._secure_status = secoc.tx("ControllerStatus", layout.status_dlc)
 
     def receive(self, can_id: int, data: bytes, t: float | None = None) -> None:
         """RX interrupt: check an incoming frame (other IDs are ignored); `t` defaults to the clock."""
         if can_id != self._enc_id:
             return
+        if self._secure_rx is not None:
+            authentic = self._secure_rx.verify(data)
+            if authentic is None:
+                self.frames_rejected += 1
+                self._good_run = 0
+                return
+            data = authentic
         status = self._rx.unpack(data)
         if status == E2E_P01STATUS_OK or status == E2E_P01STATUS_OKSOMELOST or status == E2E_P01STATUS_INITIAL:
             self.phi_meas, self.x_meas = self._rx.phi, self._rx.x
@@ -236,7 +251,14 @@ class Firmware:
             out.append((self._status_id, self._status_tx.pack(state, self.crc_errors, self.counter_errors,
                                                               self.timeouts, self.tick_overruns, self.trip_reason)))
             self._t_status = t + self.status_period_s
+        if self._secure_force is not None:
+            out = [(can_id, (self._secure_force if can_id == self._force_id else self._secure_status).protect(data))
+                   for can_id, data in out]
         return out
+
+    def secoc_status(self) -> dict[str, int] | None:
+        """EncoderAngle authentication results (ok, mac_failed, freshness_failed); None without SecOC."""
+        return None if self._secure_rx is None else self._secure_rx.status()
 
     def counters(self) -> dict[str, Any]:
         """The firmware's counters and interlock state (metrics.json ``firmware``)."""

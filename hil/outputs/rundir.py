@@ -300,6 +300,8 @@ def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str,
         m["restbus"] = rig["restbus"]
         if "latency_by_message" in rig:  # the channel model's (a real bus times its frames itself)
             m["latency_by_message"] = rig["latency_by_message"]
+    if rig.get("secoc"):
+        m["secoc"] = rig["secoc"]  # per receiver: ok, mac_failed, freshness_failed (the plant: its bursts too)
     if rig.get("can_nodes"):
         m["can_nodes"] = rig["can_nodes"]  # per node: state, TEC/REC and their maxima, time in each state
     return m

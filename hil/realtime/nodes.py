@@ -201,6 +201,8 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         "log_overflows": overflows,
         **rt.percentiles("actuation_delay", loop.actuation if loop else []),
     })
+    if io.secoc_status() is not None:
+        m["secoc"] = {"plant": io.secoc_status()}
     m.update(_timing(node, wall, report))
     inputs = {"t": np.asarray(loop.in_t if loop else []), "u": np.asarray(loop.in_u if loop else [])}
     files = node.finish(m, arrays)
@@ -433,6 +435,8 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
         "log_overflows": overflows,
         "firmware": fw.counters(),
     })
+    if fw.secoc_status() is not None:
+        m["secoc"] = {"controller": fw.secoc_status()}
     m.update(_timing(node, wall, report))
     files = node.finish(m, arrays)
     return NodeResult("controller", m, arrays, {}, node.out_dir, files, interrupted)

@@ -6,8 +6,13 @@ counts by the codec, which takes the scaling from the DBC) and ForceCommand fram
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from bus.codec import MODE_RUN, RX_STATUS_NAMES, CodecConfig, EncoderTx, ForceRx, FrameLayout, usable
+from bus.secoc import RX_AUTH_FAILED
+
+#: Consecutive ForceCommand frames failing authentication that make a burst (reported in metrics.json).
+SECOC_BURST_FRAMES = 3
 
 
 class IoBoard:
@@ -19,9 +24,13 @@ class IoBoard:
     u_max : the motor driver's force limit (N); the applied force saturates there.
     dac_lsb_n : the DAC's resolution (N); the applied force is rounded to it (0 = no extra rounding).
     watchdog_s : with no valid ForceCommand for this long the driver applies zero force.
+    secoc : a :class:`bus.secoc.SecOCConfig`: EncoderAngle frames are secured, and a ForceCommand frame that
+        fails authentication is no command at all (never applied; the watchdog zeroes the force when the valid
+        ones stop). Runs of at least :data:`SECOC_BURST_FRAMES` such frames are counted as bursts.
     """
 
-    def __init__(self, codec: CodecConfig, *, u_max: float, dac_lsb_n: float, watchdog_s: float) -> None:
+    def __init__(self, codec: CodecConfig, *, u_max: float, dac_lsb_n: float, watchdog_s: float,
+                 secoc: Any = None) -> None:
         layout = FrameLayout.load(codec)
         self.encoder_id = layout.encoder_id
         self.force_id = layout.force_id
@@ -36,6 +45,11 @@ class IoBoard:
         self.watchdog_trips = 0
         self.frames_rejected = 0
         self.frames_accepted = 0
+        self._secure_tx = secoc.tx("EncoderAngle", layout.encoder_dlc) if secoc is not None else None
+        self._secure_rx = secoc.rx("ForceCommand", layout.force_dlc) if secoc is not None else None
+        self.secoc_failed_run = 0   # ForceCommand frames failing authentication in a row, now
+        self.secoc_bursts: list[tuple[float, int]] = []  # (start time, frames) of each run of failures
+        self._t_fail = math.nan
 
     def sample(self, x: float, phi: float, end_stop: bool = False) -> bytes:
         """Sample the encoders and return an EncoderAngle payload.
@@ -43,7 +57,25 @@ class IoBoard:
         The sensor period is also the cycle of the driver's E2E check: a sample with no ForceCommand checked
         since the previous one counts NONEWDATA (Profile 1's tolerance to lost frames grows with it)."""
         self._rx.end_cycle()
+        if self._secure_tx is not None:
+            return self._secure_tx.protect(self._tx.pack(phi, x, end_stop))
         return self._tx.pack(phi, x, end_stop)
+
+    def secoc_status(self) -> dict[str, Any] | None:
+        """ForceCommand authentication: ok, mac_failed, freshness_failed, and the bursts of failures (None
+        without SecOC)."""
+        if self._secure_rx is None:
+            return None
+        self._end_burst()
+        bursts = [b for b in self.secoc_bursts if b[1] >= SECOC_BURST_FRAMES]
+        return {**self._secure_rx.status(), "bursts": len(bursts),
+                "longest_burst_frames": max((b[1] for b in self.secoc_bursts), default=0),
+                "first_burst_s": bursts[0][0] if bursts else None}
+
+    def _end_burst(self) -> None:
+        if self.secoc_failed_run:
+            self.secoc_bursts.append((self._t_fail, self.secoc_failed_run))
+            self.secoc_failed_run = 0
 
     def e2e_status(self) -> dict[str, int]:
         """ForceCommand receive statuses so far (E2E Profile 1 check results and refused frames), by name."""
@@ -54,7 +86,18 @@ class IoBoard:
         return self._tx.saturations
 
     def on_force_frame(self, data: bytes, t: float) -> int:
-        """Handle a received ForceCommand payload at time t; returns the codec's receive status."""
+        """Handle a received ForceCommand payload at time t; returns the codec's receive status (a frame that
+        fails SecOC's check: RX_AUTH_FAILED, not handed to the E2E check)."""
+        if self._secure_rx is not None:
+            authentic = self._secure_rx.verify(data)
+            if authentic is None:
+                if not self.secoc_failed_run:
+                    self._t_fail = t
+                self.secoc_failed_run += 1
+                self.frames_rejected += 1
+                return RX_AUTH_FAILED
+            self._end_burst()
+            data = authentic
         status = self._rx.unpack(data)
         if not usable(status):
             self.frames_rejected += 1

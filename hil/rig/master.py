@@ -295,6 +295,7 @@ class _Loop:
             "ioboard": {"frames_accepted": self.rig.io.frames_accepted, "frames_rejected": self.rig.io.frames_rejected,
                         "e2e_status": self.rig.io.e2e_status()},
             **self.rig.restbus_metrics(),
+            "secoc": _secoc_status(self.rig.firmware, self.rig.io),
         }
 
     def run(self, report: dict[str, Any] | None = None) -> None:
@@ -471,6 +472,12 @@ class _Loop:
 def _on_real_bus(sc: Scenario) -> bool:
     """A real-time run with a configured interface or channel puts both nodes on that python-can bus."""
     return sc["run.mode"] == "realtime" and (sc["bus.interface"] != "virtual" or sc["bus.channel"] != "")
+
+
+def _secoc_status(firmware: Any, io: Any) -> dict[str, Any] | None:
+    """SecOC's results per receiver (the controller's EncoderAngle, the plant's ForceCommand), None without."""
+    plant = io.secoc_status()
+    return None if plant is None else {"controller": firmware.secoc_status(), "plant": plant}
 
 
 def _realtime_link(sc: Scenario) -> Any:

@@ -16,6 +16,8 @@ import can
 import tomli_w
 
 from bus.restbus import shipped_dbc_dir
+from bus.errors import ConfigError as BusConfigError
+from bus.secoc import load_key
 from controller.design import load_gains
 from controller.errors import ConfigError as GainsError
 from controller.errors import shown
@@ -133,6 +135,12 @@ def _names_or_ids(v: list) -> bool:
 
 _names_or_ids.rule = "a list of message names and frame IDs (0..0x1FFFFFFF)"  # type: ignore[attr-defined]
 
+def _key_path(v: str) -> bool:
+    return "\n" not in v  # the file itself is checked with the other keys (_check_secoc): by name, not content
+
+
+_key_path.rule = "a file name"  # type: ignore[attr-defined]
+
 SEED_MAX = 2 ** 64 - 1
 MAX_STEPS = 1_000_000  # sensor samples, controller ticks or noise samples in one run: its buffers stay in memory
 FORCE_STEPS_MIN = 10   # actuator.u_max must span at least this many force (and DAC) steps
@@ -204,6 +212,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
                   "docs/bus.md)"),
         "data_bitrate": Key(4_000_000, int, _in(10_000, 1_000_000_000, text="in [1e4, 1e9]"), "",
                             "CAN FD data phase bit rate (bus.fd), at least bus.bitrate", "bit/s"),
+        "secoc": Key(False, bool, None, "", "AUTOSAR SecOC on every rig frame: freshness value and truncated "
+                     "AES-128-CMAC (needs bus.fd and bus.secoc_key_file; docs/security.md)"),
+        "secoc_key_file": Key("", str, _key_path, "", "the SecOC key: a file holding 32 hex digits, readable by "
+                              "its owner only (chmod 600); a relative path is taken from the scenario file's folder"),
+        "secoc_window": Key(16, int, _in(1, 255), "", "SecOC freshness window: a frame's freshness value may lead "
+                            "the last accepted one by at most this", "frames"),
         "port": Key(43113, int, _in(1, 65535), "",
                     "udp_multicast: UDP port (two rigs on one machine need different ports)"),
         "latency_s": Key(50e-6, float, _in(0.0, 1.0), "", "driver and processing delay", "s"),
@@ -454,7 +468,7 @@ def _coerce(dotted: str, spec: Key, value: Any, base: Path | None = None) -> Any
         raise ConfigError(f"scenario key '{dotted}' must be finite, got {shown}")
     if kind is str and "\x00" in value:
         raise ConfigError(f"scenario key '{dotted}' must not hold a NUL character, got {shown}")
-    if spec.check is _gains_file and value and base is not None:
+    if spec.check in (_gains_file, _key_path) and value and base is not None:
         value = str((base / value).absolute())  # a relative path is taken from the scenario file's folder
     if spec.check is _dbc_ref and value and base is not None and (base / value).is_file():
         value = str((base / value).absolute())
@@ -494,6 +508,7 @@ def _check_consistency(v: dict[str, dict[str, Any]]) -> None:
         raise ConfigError(
             f"scenario key 'bus.data_bitrate' ({bus['data_bitrate']!r}) must be at least bus.bitrate "
             f"({bus['bitrate']!r}): the data phase of a CAN FD frame is never slower than its arbitration")
+    _check_secoc(bus, ctl)
     ratio = max(ts, tc) / min(ts, tc)
     if abs(ratio - round(ratio)) > 1e-6 * ratio:
         raise ConfigError(
@@ -529,6 +544,24 @@ def _check_consistency(v: dict[str, dict[str, Any]]) -> None:
     _check_envelopes(v)
     if ctl["gains"]:
         _check_gains_plant(ctl["gains"], plant)
+
+
+def _check_secoc(bus: Mapping[str, Any], ctl: Mapping[str, Any]) -> None:
+    """SecOC needs CAN FD (its 4 bytes do not fit in EncoderAngle's 8) and a good key file (checked by name)."""
+    if not bus["secoc"]:
+        return
+    if not bus["fd"]:
+        raise ConfigError("scenario key 'bus.secoc' (true) needs bus.fd = true: EncoderAngle's 7 bytes and "
+                          "SecOC's 4 do not fit in a classical 8-byte frame")
+    if not bus["secoc_key_file"]:
+        raise ConfigError("scenario key 'bus.secoc_key_file' ('') must name the key file when bus.secoc = true")
+    if ctl["firmware"].startswith("qemu"):
+        raise ConfigError(f"scenario key 'controller.firmware' ({ctl['firmware']!r}) with bus.secoc = true: the "
+                          f"target's SLCAN link carries classical 8-byte frames, not SecOC's secured FD frames")
+    try:
+        load_key(bus["secoc_key_file"])
+    except BusConfigError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _check_envelopes(v: dict[str, dict[str, Any]]) -> None:

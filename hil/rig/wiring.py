@@ -6,9 +6,10 @@ import math
 from typing import Any, Callable
 
 from bus.channel import ChannelConfig
-from bus.codec import CodecConfig, FrameLayout
+from bus.codec import CodecConfig, FrameLayout, secoc_data_ids
 from bus.analysis import AnalysedMessage, response_times
 from bus.restbus import arbitration_key, check_collisions, load_plan, resolve_dbc
+from bus.secoc import SecOCConfig, load_key, secured_length
 from bus.timing import fd_offered_load, offered_load, worst_case_bits
 from controller.cfirmware import CFirmware
 from controller.design import DesignConfig, cached_design, load_gains
@@ -71,7 +72,7 @@ def codec_config(sc: Scenario) -> Any:
     """
     cfg = CodecConfig(encoder_cpr=sc["sensor.encoder_cpr"], cart_lsb_m=sc["sensor.cart_lsb_m"],
                       force_lsb_n=sc["actuator.force_lsb_n"], max_counter_delta=sc["bus.max_counter_delta"],
-                      fd=sc["bus.fd"])
+                      fd=sc["bus.fd"], secoc=sc["bus.secoc"])
     layout = FrameLayout.load(cfg)
     trip_phi, trip_x = sc["controller.trip_phi_rad"], sc["controller.trip_x_m"]
     needs = (
@@ -97,11 +98,13 @@ def status_period_s() -> float:
 
 def rig_messages(sc: Scenario) -> list[tuple[str, int, int, float]]:
     """The rig's periodic frames as ``(name, frame ID, DLC, period s)``: EncoderAngle every sensor period,
-    ForceCommand every controller period, the ControllerStatus heartbeat."""
+    ForceCommand every controller period, the ControllerStatus heartbeat (with SecOC, the secured PDU's FD
+    length)."""
     layout = FrameLayout.load(codec_config(sc))
-    return [("EncoderAngle", layout.encoder_id, layout.encoder_dlc, sc["sensor.period_s"]),
-            ("ForceCommand", layout.force_id, layout.force_dlc, sc["controller.period_s"]),
-            ("ControllerStatus", layout.status_id, layout.status_dlc, status_period_s())]
+    size = secured_length if sc["bus.secoc"] else int
+    return [("EncoderAngle", layout.encoder_id, size(layout.encoder_dlc), sc["sensor.period_s"]),
+            ("ForceCommand", layout.force_id, size(layout.force_dlc), sc["controller.period_s"]),
+            ("ControllerStatus", layout.status_id, size(layout.status_dlc), status_period_s())]
 
 
 def restbus_plan(sc: Scenario) -> Any:
@@ -168,9 +171,17 @@ def channel_config(sc: Scenario, plan: Any = None) -> Any:
                          **({"fd": True, "data_bitrate": sc["bus.data_bitrate"]} if fd else {}))
 
 
+def secoc_config(sc: Scenario) -> SecOCConfig | None:
+    """The scenario's SecOC (key, freshness window, data IDs from the DBC), or None when bus.secoc is off."""
+    if not sc["bus.secoc"]:
+        return None
+    return SecOCConfig(key=load_key(sc["bus.secoc_key_file"]), window=sc["bus.secoc_window"],
+                       data_ids=tuple(secoc_data_ids(codec_config(sc)).items()))
+
+
 def make_ioboard(sc: Scenario) -> Any:
     return IoBoard(codec_config(sc), u_max=sc["actuator.u_max"], dac_lsb_n=sc["actuator.dac_lsb_n"],
-                   watchdog_s=sc["actuator.watchdog_s"])
+                   watchdog_s=sc["actuator.watchdog_s"], secoc=secoc_config(sc))
 
 
 def make_firmware(sc: Scenario, clock: Callable[[], float], gains: dict[str, Any] | None = None) -> Any:
@@ -183,11 +194,12 @@ def make_firmware(sc: Scenario, clock: Callable[[], float], gains: dict[str, Any
                   arm_phi_rad=sc["controller.arm_phi_rad"], arm_x_m=sc["controller.arm_x_m"], clock=clock)
     gains = gains if gains is not None else gains_for(sc)
     firmware = sc["controller.firmware"]
-    if firmware == "python":
-        return Firmware(gains, **kwargs)
     if firmware in PIL_FIRMWARES:  # processor-in-the-loop: the C firmware on an emulated Cortex-M4F (docs/pil.md)
         from controller.pil.link import QemuFirmware
 
         return QemuFirmware(gains, precision=PIL_FIRMWARES[firmware], realtime=sc["run.mode"] == "realtime",
                             **kwargs)
+    kwargs["secoc"] = secoc_config(sc)
+    if firmware == "python":
+        return Firmware(gains, **kwargs)
     return CFirmware(gains, precision="float" if firmware == "c-float" else "double", **kwargs)

@@ -1,0 +1,215 @@
+"""AUTOSAR Secure Onboard Communication (SecOC) for the rig's CAN FD frames: freshness and an AES-128-CMAC.
+
+For every rig message (``SecOC_DataID`` in the run's DBC)::
+
+    secured PDU   = authentic PDU | FV_trunc (1 byte) | MAC_trunc (3 bytes), zero-padded to the FD frame length
+    authentic PDU = the E2E Profile 1 protected payload (CRC byte 0, counter in byte 1), as on classical CAN
+    FV            = 32-bit freshness counter per message at its sender, 1 in the first frame, +1 per frame
+    MAC           = AES-128-CMAC(key, DataID (2 bytes big-endian) | authentic PDU | FV (4 bytes big-endian))
+    MAC_trunc     = the first 3 bytes of MAC
+
+A receiver rebuilds the full FV from the last one it accepted and FV_trunc (the smallest value above the last
+accepted whose low byte is FV_trunc), refuses it when it lies more than ``window`` past the last accepted
+(``freshness_failed``), then checks MAC_trunc (``mac_failed``, also for a frame of the wrong length or with
+non-zero padding); only a frame that passes both moves the last accepted FV on (``ok``). A refused frame is
+never handed on: the E2E check and the firmware's or motor driver's timeouts then act as for a lost frame.
+
+Keys: one AES-128 key, 32 hex digits in a file only its owner may read (:func:`load_key`). The key is held in
+a :class:`SecOCKey`, whose text forms never show it; no output of the rig carries it.
+"""
+from __future__ import annotations
+
+import hmac
+import os
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography.hazmat.primitives import cmac
+from cryptography.hazmat.primitives.ciphers import algorithms
+
+from bus.errors import ConfigError
+from bus.timing import fd_padded_length
+
+FV_TRUNC_BYTES = 1
+MAC_TRUNC_BYTES = 3
+#: Bytes SecOC adds to the authentic PDU (before padding).
+OVERHEAD_BYTES = FV_TRUNC_BYTES + MAC_TRUNC_BYTES
+#: DBC message attribute holding the 16-bit SecOC data ID.
+DATA_ID_ATTRIBUTE = "SecOC_DataID"
+#: The rig's SecOC data IDs where the DBC defines none (the packaged DBC leaves the attribute out, so that the
+#: DBC of a run without SecOC stays as it was); written into the run's DBC when SecOC is on.
+DEFAULT_DATA_IDS = {"EncoderAngle": 0x5101, "ForceCommand": 0x5102, "ControllerStatus": 0x5103}
+#: Default freshness window: a frame may be this many frames ahead of the last one accepted.
+DEFAULT_WINDOW = 16
+FV_MAX = 0xFFFFFFFF
+STATUS_NAMES = ("ok", "mac_failed", "freshness_failed")
+OK, MAC_FAILED, FRESHNESS_FAILED = range(3)
+#: A receive status beside bus.codec's: SecOC refused the frame, it never reached the E2E check.
+RX_AUTH_FAILED = 0x09
+
+
+class SecOCKey:
+    """A 128-bit key; ``repr`` and ``str`` never show it (it travels in configuration objects)."""
+
+    __slots__ = ("_key",)
+
+    def __init__(self, key: bytes) -> None:
+        if not isinstance(key, bytes) or len(key) != 16:
+            raise ConfigError("a SecOC key must be 16 bytes (AES-128)")
+        self._key = key
+
+    def secret(self) -> bytes:
+        """The key's bytes, for the MAC functions only."""
+        return self._key
+
+    def __repr__(self) -> str:
+        return "SecOCKey(<hidden>)"
+
+    __str__ = __repr__
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, SecOCKey) and hmac.compare_digest(self._key, other._key)
+
+    def __hash__(self) -> int:
+        return hash((SecOCKey, len(self._key)))  # equal keys hash equal; the hash tells nothing of the key
+
+    def __reduce__(self):  # sweep workers get the key as their scenario's key file, never pickled
+        raise TypeError("a SecOC key is not pickled; pass its key file")
+
+
+def load_key(path: str | Path, *, name: str = "bus.secoc_key_file") -> SecOCKey:
+    """Read a key file: one AES-128 key as 32 hex digits (surrounding whitespace allowed).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``name`` and the file, never its content: the file is missing or unreadable, readable or
+        writable by group or others, or does not hold exactly 32 hex digits.
+    """
+    file = Path(path)
+    try:
+        st = os.stat(file)
+    except FileNotFoundError:
+        raise ConfigError(f"scenario key '{name}' ({str(file)!r}): no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"scenario key '{name}' ({str(file)!r}): cannot read it: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(f"scenario key '{name}' ({str(file)!r}) is not a regular file")
+    if st.st_mode & 0o077:
+        raise ConfigError(f"scenario key '{name}' ({str(file)!r}) is open to group or others (mode "
+                          f"{stat.S_IMODE(st.st_mode):04o}): a key file must be readable by its owner only "
+                          f"(chmod 600)")
+    try:
+        raw = file.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"scenario key '{name}' ({str(file)!r}): cannot read it: {exc.strerror}") from None
+    text = raw.strip()
+    if len(text) != 32 or any(c not in b"0123456789abcdefABCDEF" for c in text):
+        raise ConfigError(f"scenario key '{name}' ({str(file)!r}) must hold one AES-128 key as 32 hex digits "
+                          f"({len(raw)} bytes found; the content is not shown)")
+    return SecOCKey(bytes.fromhex(text.decode("ascii")))
+
+
+def secured_length(authentic_length: int) -> int:
+    """The FD frame length of a secured PDU whose authentic PDU has ``authentic_length`` bytes."""
+    return fd_padded_length(authentic_length + OVERHEAD_BYTES)
+
+
+class _Mac:
+    """AES-128-CMAC over DataID | PDU | FV with the key schedule done once (a copy per MAC)."""
+
+    __slots__ = ("_base", "_prefix")
+
+    def __init__(self, key: SecOCKey, data_id: int) -> None:
+        if isinstance(data_id, bool) or not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
+            raise ConfigError(f"{DATA_ID_ATTRIBUTE} must be a 16-bit integer, got {data_id!r}")
+        self._base = cmac.CMAC(algorithms.AES(key.secret()))
+        self._prefix = data_id.to_bytes(2, "big")
+
+    def truncated(self, authentic: bytes, fv: int) -> bytes:
+        c = self._base.copy()
+        c.update(self._prefix + authentic + fv.to_bytes(4, "big"))
+        return c.finalize()[:MAC_TRUNC_BYTES]
+
+
+def mac(key: SecOCKey, data_id: int, authentic: bytes, fv: int) -> bytes:
+    """The full 16-byte AES-128-CMAC of a secured PDU (see the module docstring)."""
+    c = cmac.CMAC(algorithms.AES(key.secret()))
+    c.update(data_id.to_bytes(2, "big") + bytes(authentic) + fv.to_bytes(4, "big"))
+    return c.finalize()
+
+
+class SecOCTx:
+    """The sender's side of one message: ``protect`` secures each authentic PDU with the next FV."""
+
+    __slots__ = ("_mac", "fv", "length", "_pad")
+
+    def __init__(self, key: SecOCKey, data_id: int, authentic_length: int) -> None:
+        self._mac = _Mac(key, data_id)
+        self.fv = 0  # the last FV sent
+        self.length = secured_length(authentic_length)
+        self._pad = bytes(self.length - authentic_length - OVERHEAD_BYTES)
+
+    def protect(self, authentic: bytes) -> bytes:
+        fv = self.fv = (self.fv + 1) & FV_MAX
+        return authentic + bytes((fv & 0xFF,)) + self._mac.truncated(authentic, fv) + self._pad
+
+
+class SecOCRx:
+    """The receiver's side of one message: ``verify`` returns the authentic PDU, or None for a refused frame
+    (counted in ``counts``: ok, mac_failed, freshness_failed)."""
+
+    __slots__ = ("_mac", "fv", "window", "_n", "length", "counts", "_zeros")
+
+    def __init__(self, key: SecOCKey, data_id: int, authentic_length: int, window: int = DEFAULT_WINDOW) -> None:
+        if isinstance(window, bool) or not isinstance(window, int) or not 1 <= window <= 255:
+            raise ConfigError(f"bus.secoc_window must be an integer in [1, 255], got {window!r}")
+        self._mac = _Mac(key, data_id)
+        self.fv = 0  # the last FV accepted
+        self.window = window
+        self._n = authentic_length
+        self.length = secured_length(authentic_length)
+        self._zeros = bytes(self.length - authentic_length - OVERHEAD_BYTES)
+        self.counts = [0, 0, 0]
+
+    def verify(self, pdu: bytes) -> bytes | None:
+        n = self._n
+        if len(pdu) != self.length or pdu[n + OVERHEAD_BYTES:] != self._zeros:
+            self.counts[MAC_FAILED] += 1
+            return None
+        last = self.fv
+        fv = (last & ~0xFF) | pdu[n]
+        if fv <= last:
+            fv += 0x100
+        if fv - last > self.window or fv > FV_MAX:
+            self.counts[FRESHNESS_FAILED] += 1
+            return None
+        authentic = bytes(pdu[:n])
+        if not hmac.compare_digest(self._mac.truncated(authentic, fv), bytes(pdu[n + 1:n + OVERHEAD_BYTES])):
+            self.counts[MAC_FAILED] += 1
+            return None
+        self.fv = fv
+        self.counts[OK] += 1
+        return authentic
+
+    def status(self) -> dict[str, int]:
+        return dict(zip(STATUS_NAMES, self.counts))
+
+
+@dataclass(frozen=True)
+class SecOCConfig:
+    """SecOC of a run: the key, the freshness window, and the data ID of each rig message by name."""
+
+    key: SecOCKey
+    window: int = DEFAULT_WINDOW
+    data_ids: tuple[tuple[str, int], ...] = tuple(DEFAULT_DATA_IDS.items())
+
+    def data_id(self, message: str) -> int:
+        return dict(self.data_ids)[message]
+
+    def tx(self, message: str, authentic_length: int) -> SecOCTx:
+        return SecOCTx(self.key, self.data_id(message), authentic_length)
+
+    def rx(self, message: str, authentic_length: int) -> SecOCRx:
+        return SecOCRx(self.key, self.data_id(message), authentic_length, self.window)
