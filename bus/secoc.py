@@ -40,8 +40,10 @@ DATA_ID_ATTRIBUTE = "SecOC_DataID"
 #: The rig's SecOC data IDs where the DBC defines none (the packaged DBC leaves the attribute out, so that the
 #: DBC of a run without SecOC stays as it was); written into the run's DBC when SecOC is on.
 DEFAULT_DATA_IDS = {"EncoderAngle": 0x5101, "ForceCommand": 0x5102, "ControllerStatus": 0x5103}
-#: Default freshness window: a frame may be this many frames ahead of the last one accepted.
-DEFAULT_WINDOW = 16
+#: Default freshness window: a frame may be this many frames ahead of the last one accepted. More lost frames
+#: in a row than this and the stream does not resynchronise (every later FV is refused); 64 frames are 64 ms at
+#: 1 kHz, three times the firmware's timeout and the motor driver's watchdog, which act long before.
+DEFAULT_WINDOW = 64
 FV_MAX = 0xFFFFFFFF
 STATUS_NAMES = ("ok", "mac_failed", "freshness_failed")
 OK, MAC_FAILED, FRESHNESS_FAILED = range(3)

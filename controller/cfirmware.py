@@ -17,19 +17,22 @@ from pathlib import Path
 from typing import Any, Callable
 
 from bus.codec import RX_STATUS_NAMES, CodecConfig, FrameLayout, MessageLayout, SignalLayout
+from bus.secoc import STATUS_NAMES as SECOC_STATUS_NAMES
 from controller import cbuild
 from controller.design import validate_gains
-from controller.errors import BuildError, ConfigError, FirmwareError
+from controller.errors import BuildError, FirmwareError
 from controller.firmware import ARM_PHI_RAD, ARM_X_M, TRIP_PHI_RAD, TRIP_X_M, Firmware, check_options
 from controller.laws import LAWS, OBSERVER_INITS, OBSERVERS, check_choice
 from controller.observers import Eso, Hoicd
 
-ABI_VERSION = 3
+ABI_VERSION = 4
 FIRMWARES = ("python", "c")
+MAX_DLC = 64  # cfw.h CFW_MAX_DLC: a CAN FD frame's data
 
 
 _INIT_ERRORS = {-1: "no parameters", -2: "a law, observer or option out of range", -3: "a non-positive period",
-                -4: "a frame layout that does not fit its frame", -5: "a T-S bound with min >= max", -6: "an arm envelope not inside the trip envelope"}
+                -4: "a frame layout that does not fit its frame", -5: "a T-S bound with min >= max", -6: "an arm envelope not inside the trip envelope",
+                -7: "a SecOC freshness window outside 1..255"}
 
 
 def _structs(real: type) -> dict[str, type]:
@@ -59,11 +62,13 @@ def _structs(real: type) -> dict[str, type]:
                     ("phi_obs", real * 21), ("x_obs", real * 15),
                     ("encoder", Message), ("force", Message), ("status", Message),
                     *((name, Signal) for name in ("phi", "x", "end_stop", "force_n", "mode", "st_state", "st_crc",
-                                                  "st_counter", "st_timeouts", "st_overruns", "st_trip"))]
+                                                  "st_counter", "st_timeouts", "st_overruns", "st_trip")),
+                    ("secoc", u32), ("secoc_window", u32), ("secoc_data_id", ctypes.c_uint16 * 3),
+                    ("pad2_", ctypes.c_uint16), ("secoc_key", ctypes.c_uint8 * 16)]
 
     class Frame(ctypes.Structure):
         _fields_ = [("t", ctypes.c_double), ("can_id", u32), ("len", ctypes.c_uint8),
-                    ("data", ctypes.c_uint8 * 8), ("pad_", ctypes.c_uint8 * 3)]
+                    ("data", ctypes.c_uint8 * MAX_DLC), ("pad_", ctypes.c_uint8 * 3)]
 
     class Telemetry(ctypes.Structure):
         _fields_ = [("phi_meas", real), ("x_meas", real), ("phi_dot_hat", real), ("x_dot_hat", real),
@@ -71,7 +76,8 @@ def _structs(real: type) -> dict[str, type]:
                     ("length_errors", u32), ("timeouts", u32), ("tick_overruns", u32), ("frames_ok", u32),
                     ("frames_rejected", u32), ("nonfinite_faults", u32), ("last_rx_status", u32),
                     ("tx_saturations", u32), ("e2e_counts", u32 * len(RX_STATUS_NAMES)), ("trips", u32),
-                    ("trip_reason", u32), ("arm_refusals", u32), ("pad_", u32), ("t_trip", ctypes.c_double)]
+                    ("trip_reason", u32), ("arm_refusals", u32), ("pad_", u32), ("t_trip", ctypes.c_double),
+                    ("secoc_counts", u32 * 3), ("pad2_", u32)]
 
     return {"Signal": Signal, "Message": Message, "Params": Params, "Frame": Frame, "Telemetry": Telemetry}
 
@@ -106,6 +112,10 @@ class Library:
         dll.cfw_tick.restype = ctypes.c_uint32
         real = ctypes.c_double if precision == "double" else ctypes.c_float
         dll.cfw_law.argtypes, dll.cfw_law.restype = [real] * 4, real
+        dll.cfw_aes128_encrypt.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_char_p]
+        dll.cfw_aes128_encrypt.restype = None
+        dll.cfw_aes_cmac.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32, ctypes.c_char_p]
+        dll.cfw_aes_cmac.restype = None
         dll.cfw_telemetry.argtypes, dll.cfw_telemetry.restype = [], ctypes.c_void_p
         self.telemetry = t["Telemetry"].from_address(dll.cfw_telemetry())
         self.owner: list[Any] = [None]  # the CFirmware that initialised the image last
@@ -136,8 +146,9 @@ def _message(struct: type, m: MessageLayout) -> Any:
 def make_params(lib: Library, gains: dict[str, Any], *, law: str, observer: str, period_s: float,
                 layout: FrameLayout, u_max: float, timeout_s: float, rearm_frames: int, status_period_s: float,
                 observer_init: str, x_hoicd: bool, trip_phi_rad: float = TRIP_PHI_RAD, trip_x_m: float = TRIP_X_M,
-                arm_phi_rad: float = ARM_PHI_RAD, arm_x_m: float = ARM_X_M) -> Any:
-    """The C parameter struct from a (validated) gains document, the options and the frame layout.
+                arm_phi_rad: float = ARM_PHI_RAD, arm_x_m: float = ARM_X_M, secoc: Any = None) -> Any:
+    """The C parameter struct from a (validated) gains document, the options, the frame layout and the SecOC
+    configuration (a :class:`bus.secoc.SecOCConfig` or None).
 
     The observers' discrete matrices are those controller.observers computes for the Python firmware.
     """
@@ -179,6 +190,10 @@ def make_params(lib: Library, gains: dict[str, Any], *, law: str, observer: str,
     p.st_state, p.st_crc, p.st_counter = (_signal(sig, st[n]) for n in ("State", "CrcErrors", "CounterErrors"))
     p.st_timeouts, p.st_overruns = _signal(sig, st["Timeouts"]), _signal(sig, st["TickOverruns"])
     p.st_trip = _signal(sig, st["TripReason"])
+    if secoc is not None:
+        p.secoc, p.secoc_window = 1, secoc.window
+        p.secoc_data_id[:] = [secoc.data_id(n) for n in ("EncoderAngle", "ForceCommand", "ControllerStatus")]
+        p.secoc_key[:] = list(secoc.key.secret())
     return p
 
 
@@ -196,9 +211,6 @@ class CFirmware:
                  trip_phi_rad: float = TRIP_PHI_RAD, trip_x_m: float = TRIP_X_M, arm_phi_rad: float = ARM_PHI_RAD,
                  arm_x_m: float = ARM_X_M, precision: str = "double", library: Path | None = None,
                  secoc: Any = None) -> None:
-        if secoc is not None:
-            raise ConfigError("scenario key 'controller.firmware' (the C firmware) does not implement SecOC: "
-                              "use controller.firmware = python with bus.secoc = true")
         check_options(law=law, observer=observer, observer_init=observer_init, cart_velocity=cart_velocity,
                       period_s=period_s, u_max=u_max, timeout_s=timeout_s, status_period_s=status_period_s,
                       trip_phi_rad=trip_phi_rad, trip_x_m=trip_x_m, arm_phi_rad=arm_phi_rad, arm_x_m=arm_x_m,
@@ -218,7 +230,8 @@ class CFirmware:
                                    u_max=float(u_max), timeout_s=float(timeout_s), rearm_frames=rearm_frames,
                                    status_period_s=float(status_period_s), observer_init=observer_init,
                                    x_hoicd=cart_velocity == "hoicd", trip_phi_rad=float(trip_phi_rad),
-                                   trip_x_m=float(trip_x_m), arm_phi_rad=float(arm_phi_rad), arm_x_m=float(arm_x_m))
+                                   trip_x_m=float(trip_x_m), arm_phi_rad=float(arm_phi_rad), arm_x_m=float(arm_x_m),
+                                   secoc=secoc)
         self.trip_phi_rad, self.trip_x_m = float(trip_phi_rad), float(trip_x_m)
         self.arm_phi_rad, self.arm_x_m = float(arm_phi_rad), float(arm_x_m)
         Frame = lib.types["Frame"]
@@ -231,6 +244,8 @@ class CFirmware:
         self._force_id, self._status_id = layout.force_id, layout.status_id
         self._force_dlc, self._status_dlc = layout.force_dlc, layout.status_dlc
         rc = lib.dll.cfw_init(ctypes.byref(self._params))
+        ctypes.memset(ctypes.addressof(self._params.secoc_key), 0, 16)  # the firmware keeps its expanded key only
+        self._secoc = secoc is not None
         if rc != 0:
             raise FirmwareError(f"the C firmware refused its parameters: {_INIT_ERRORS.get(rc, rc)}")
         self._owner[0] = self
@@ -254,6 +269,11 @@ class CFirmware:
         if t is None:
             t = self._clock()
         n = self._c_tick(t, None, 0, self._tx_addr, 2)
+        if self._secoc:  # secured PDUs: the length the firmware wrote
+            out = [(self._force_id, ctypes.string_at(self._tx_data[0], self._tx[0].len))]
+            if n == 2:
+                out.append((self._status_id, ctypes.string_at(self._tx_data[1], self._tx[1].len)))
+            return out
         out = [(self._force_id, ctypes.string_at(self._tx_data[0], self._force_dlc))]
         if n == 2:
             out.append((self._status_id, ctypes.string_at(self._tx_data[1], self._status_dlc)))
@@ -265,6 +285,10 @@ class CFirmware:
     def e2e_status(self) -> dict[str, int]:
         """EncoderAngle receive statuses so far (E2E Profile 1 check results and refused frames), by name."""
         return dict(zip(RX_STATUS_NAMES, self._tm.e2e_counts))
+
+    def secoc_status(self) -> dict[str, int] | None:
+        """EncoderAngle authentication results (ok, mac_failed, freshness_failed); None without SecOC."""
+        return dict(zip(SECOC_STATUS_NAMES, self._tm.secoc_counts)) if self._secoc else None
 
     def law_value(self, x: float, x_dot: float, phi: float, phi_dot: float) -> float:
         """The configured law at a state, evaluated by the C firmware (unsaturated)."""

@@ -187,12 +187,3 @@ def test_a_secoc_run_every_frame_verified_independently_and_the_key_in_no_output
         content = p.read_bytes()
         assert not any(form in content for form in forms), p.name
     assert str(key) in (out / "scenario.toml").read_text()  # the file's name, not its content
-
-
-def test_the_c_firmware_refuses_secoc_by_name(tmp_path: Path) -> None:
-    from hil.rig.wiring import make_firmware
-
-    sc = load_scenario(None, ["bus.fd=true", "bus.secoc=true", f"bus.secoc_key_file={_key_file(tmp_path)}",
-                              "controller.firmware=c"])
-    with pytest.raises(Exception, match="controller.firmware"):
-        make_firmware(sc, clock=lambda: 0.0)

@@ -53,6 +53,15 @@ typedef struct {
     uint64_t nibble;
 } p01_tx_t;
 
+/* SecOC's state: the expanded key, CMAC's subkeys, the freshness values */
+typedef struct {
+    uint8_t rk[176];       /* AES-128 round keys */
+    uint8_t k1[16], k2[16]; /* RFC 4493 subkeys */
+    uint32_t fv_rx;        /* EncoderAngle: the last FV accepted */
+    uint32_t fv_force, fv_status; /* the last FV sent */
+    uint32_t len_rx, len_force, len_status; /* secured PDU lengths (CAN FD lengths) */
+} secoc_t;
+
 static struct {
     cfw_params_t p;
     cfw_telemetry_t tm;
@@ -65,6 +74,7 @@ static struct {
     p01_check_t enc_check;
     p01_tx_t force_tx, status_tx;
     uint8_t crc_table[256];
+    secoc_t sec;
     uint32_t ready;
 } fw;
 
@@ -180,6 +190,170 @@ static void finish(cfw_frame_t *f, const cfw_message_t *msg, p01_tx_t *tx, uint6
     f->len = msg->dlc;
     for (uint32_t i = 0; i < CFW_MAX_DLC; ++i) f->data[i] = (i < msg->dlc) ? (uint8_t)(body >> (8u * i)) : 0u;
     f->data[0] = crc_payload(tx->start[counter], f->data, msg->dlc);
+}
+
+/* ---- AES-128 (FIPS-197) and AES-CMAC (RFC 4493) for SecOC ----
+ *
+ * Timing: no branch and no loop bound depends on the key or the data. The S-box is a 256-byte table indexed by
+ * secret bytes: on a Cortex-M4 (no data cache; flash and SRAM reads take fixed cycles) that is constant time;
+ * on a processor with data caches the access pattern can leak through cache timing to code sharing the cache,
+ * which the rig's host runs do not defend against (docs/security.md). xtime and the subkey doubling are
+ * branch-free; the MAC comparison reads every byte. */
+
+static const uint8_t aes_sbox[256] = {
+    0x63, 0x7c, 0x77, 0x7b, 0xf2, 0x6b, 0x6f, 0xc5, 0x30, 0x01, 0x67, 0x2b, 0xfe, 0xd7, 0xab, 0x76,
+    0xca, 0x82, 0xc9, 0x7d, 0xfa, 0x59, 0x47, 0xf0, 0xad, 0xd4, 0xa2, 0xaf, 0x9c, 0xa4, 0x72, 0xc0,
+    0xb7, 0xfd, 0x93, 0x26, 0x36, 0x3f, 0xf7, 0xcc, 0x34, 0xa5, 0xe5, 0xf1, 0x71, 0xd8, 0x31, 0x15,
+    0x04, 0xc7, 0x23, 0xc3, 0x18, 0x96, 0x05, 0x9a, 0x07, 0x12, 0x80, 0xe2, 0xeb, 0x27, 0xb2, 0x75,
+    0x09, 0x83, 0x2c, 0x1a, 0x1b, 0x6e, 0x5a, 0xa0, 0x52, 0x3b, 0xd6, 0xb3, 0x29, 0xe3, 0x2f, 0x84,
+    0x53, 0xd1, 0x00, 0xed, 0x20, 0xfc, 0xb1, 0x5b, 0x6a, 0xcb, 0xbe, 0x39, 0x4a, 0x4c, 0x58, 0xcf,
+    0xd0, 0xef, 0xaa, 0xfb, 0x43, 0x4d, 0x33, 0x85, 0x45, 0xf9, 0x02, 0x7f, 0x50, 0x3c, 0x9f, 0xa8,
+    0x51, 0xa3, 0x40, 0x8f, 0x92, 0x9d, 0x38, 0xf5, 0xbc, 0xb6, 0xda, 0x21, 0x10, 0xff, 0xf3, 0xd2,
+    0xcd, 0x0c, 0x13, 0xec, 0x5f, 0x97, 0x44, 0x17, 0xc4, 0xa7, 0x7e, 0x3d, 0x64, 0x5d, 0x19, 0x73,
+    0x60, 0x81, 0x4f, 0xdc, 0x22, 0x2a, 0x90, 0x88, 0x46, 0xee, 0xb8, 0x14, 0xde, 0x5e, 0x0b, 0xdb,
+    0xe0, 0x32, 0x3a, 0x0a, 0x49, 0x06, 0x24, 0x5c, 0xc2, 0xd3, 0xac, 0x62, 0x91, 0x95, 0xe4, 0x79,
+    0xe7, 0xc8, 0x37, 0x6d, 0x8d, 0xd5, 0x4e, 0xa9, 0x6c, 0x56, 0xf4, 0xea, 0x65, 0x7a, 0xae, 0x08,
+    0xba, 0x78, 0x25, 0x2e, 0x1c, 0xa6, 0xb4, 0xc6, 0xe8, 0xdd, 0x74, 0x1f, 0x4b, 0xbd, 0x8b, 0x8a,
+    0x70, 0x3e, 0xb5, 0x66, 0x48, 0x03, 0xf6, 0x0e, 0x61, 0x35, 0x57, 0xb9, 0x86, 0xc1, 0x1d, 0x9e,
+    0xe1, 0xf8, 0x98, 0x11, 0x69, 0xd9, 0x8e, 0x94, 0x9b, 0x1e, 0x87, 0xe9, 0xce, 0x55, 0x28, 0xdf,
+    0x8c, 0xa1, 0x89, 0x0d, 0xbf, 0xe6, 0x42, 0x68, 0x41, 0x99, 0x2d, 0x0f, 0xb0, 0x54, 0xbb, 0x16,
+};
+
+static uint8_t xtime(uint8_t x) { return (uint8_t)((x << 1) ^ (0x1Bu & (0u - (uint32_t)(x >> 7)))); }
+
+static void aes128_expand(const uint8_t key[16], uint8_t rk[176]) {
+    static const uint8_t rcon[10] = {0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x40, 0x80, 0x1B, 0x36};
+    for (uint32_t i = 0; i < 16u; ++i) rk[i] = key[i];
+    for (uint32_t i = 16; i < 176u; i += 4u) {
+        uint8_t t0 = rk[i - 4u], t1 = rk[i - 3u], t2 = rk[i - 2u], t3 = rk[i - 1u];
+        if (i % 16u == 0u) { /* RotWord, SubWord, Rcon */
+            uint8_t r = t0;
+            t0 = (uint8_t)(aes_sbox[t1] ^ rcon[i / 16u - 1u]);
+            t1 = aes_sbox[t2];
+            t2 = aes_sbox[t3];
+            t3 = aes_sbox[r];
+        }
+        rk[i] = (uint8_t)(rk[i - 16u] ^ t0);
+        rk[i + 1u] = (uint8_t)(rk[i - 15u] ^ t1);
+        rk[i + 2u] = (uint8_t)(rk[i - 14u] ^ t2);
+        rk[i + 3u] = (uint8_t)(rk[i - 13u] ^ t3);
+    }
+}
+
+/* one block; the state is column-major, s[4 c + r], as the input bytes */
+static void aes128_block(const uint8_t rk[176], const uint8_t in[16], uint8_t out[16]) {
+    uint8_t s[16], t[16];
+    for (uint32_t i = 0; i < 16u; ++i) s[i] = (uint8_t)(in[i] ^ rk[i]);
+    for (uint32_t round = 1; round <= 10u; ++round) {
+        for (uint32_t c = 0; c < 4u; ++c) /* SubBytes and ShiftRows: row r moves left by r */
+            for (uint32_t r = 0; r < 4u; ++r) t[4u * c + r] = aes_sbox[s[4u * ((c + r) % 4u) + r]];
+        for (uint32_t c = 0; c < 4u; ++c) {
+            uint8_t *a = &t[4u * c];
+            if (round < 10u) { /* MixColumns */
+                uint8_t a0 = a[0], a1 = a[1], a2 = a[2], a3 = a[3], all = (uint8_t)(a0 ^ a1 ^ a2 ^ a3);
+                a[0] = (uint8_t)(a0 ^ all ^ xtime((uint8_t)(a0 ^ a1)));
+                a[1] = (uint8_t)(a1 ^ all ^ xtime((uint8_t)(a1 ^ a2)));
+                a[2] = (uint8_t)(a2 ^ all ^ xtime((uint8_t)(a2 ^ a3)));
+                a[3] = (uint8_t)(a3 ^ all ^ xtime((uint8_t)(a3 ^ a0)));
+            }
+            for (uint32_t r = 0; r < 4u; ++r) s[4u * c + r] = (uint8_t)(a[r] ^ rk[16u * round + 4u * c + r]);
+        }
+    }
+    for (uint32_t i = 0; i < 16u; ++i) out[i] = s[i];
+}
+
+static void cmac_double(const uint8_t in[16], uint8_t out[16]) {
+    uint8_t carry = (uint8_t)(in[0] >> 7);
+    for (uint32_t i = 0; i < 15u; ++i) out[i] = (uint8_t)((in[i] << 1) | (in[i + 1u] >> 7));
+    out[15] = (uint8_t)((in[15] << 1) ^ (0x87u & (0u - (uint32_t)carry)));
+}
+
+static void cmac_subkeys(const uint8_t rk[176], uint8_t k1[16], uint8_t k2[16]) {
+    uint8_t zero[16] = {0}, l[16];
+    aes128_block(rk, zero, l);
+    cmac_double(l, k1);
+    cmac_double(k1, k2);
+}
+
+/* RFC 4493 section 2.4: CBC-MAC over the blocks, the last one XORed with K1 (complete) or padded 10* and XORed
+ * with K2 */
+static void cmac(const uint8_t rk[176], const uint8_t k1[16], const uint8_t k2[16], const uint8_t *msg,
+                 uint32_t len, uint8_t mac[16]) {
+    uint32_t n = len == 0u ? 1u : (len + 15u) / 16u;
+    int complete = len != 0u && len % 16u == 0u;
+    uint8_t x[16] = {0}, y[16];
+    for (uint32_t b = 0; b < n; ++b) {
+        for (uint32_t i = 0; i < 16u; ++i) {
+            uint32_t k = 16u * b + i;
+            uint8_t m = k < len ? msg[k] : (k == len ? 0x80u : 0u);
+            if (b == n - 1u) m = (uint8_t)(m ^ (complete ? k1[i] : k2[i]));
+            y[i] = (uint8_t)(x[i] ^ m);
+        }
+        aes128_block(rk, y, x);
+    }
+    for (uint32_t i = 0; i < 16u; ++i) mac[i] = x[i];
+}
+
+void cfw_aes128_encrypt(const uint8_t key[16], const uint8_t in[16], uint8_t out[16]) {
+    uint8_t rk[176];
+    aes128_expand(key, rk);
+    aes128_block(rk, in, out);
+}
+
+void cfw_aes_cmac(const uint8_t key[16], const uint8_t *msg, uint32_t len, uint8_t mac[16]) {
+    uint8_t rk[176], k1[16], k2[16];
+    aes128_expand(key, rk);
+    cmac_subkeys(rk, k1, k2);
+    cmac(rk, k1, k2, msg, len, mac);
+}
+
+/* ---- SecOC (bus/secoc.py): secured PDU = authentic | FV & 0xFF | MAC[0..2] | zeros to the CAN FD length ---- */
+
+static uint32_t fd_length(uint32_t n) {
+    static const uint8_t lengths[] = {0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64};
+    for (uint32_t i = 0; i < sizeof lengths; ++i)
+        if (lengths[i] >= n) return lengths[i];
+    return 64u;
+}
+
+/* MAC[0..2] of DataID BE16 | pdu[0..n) | FV BE32 */
+static void secoc_mac3(uint16_t data_id, const uint8_t *pdu, uint32_t n, uint32_t fv, uint8_t out[3]) {
+    uint8_t msg[2u + 8u + 4u], mac[16];
+    msg[0] = (uint8_t)(data_id >> 8);
+    msg[1] = (uint8_t)data_id;
+    for (uint32_t i = 0; i < n; ++i) msg[2u + i] = pdu[i];
+    for (uint32_t i = 0; i < 4u; ++i) msg[2u + n + i] = (uint8_t)(fv >> (24u - 8u * i));
+    cmac(fw.sec.rk, fw.sec.k1, fw.sec.k2, msg, 2u + n + 4u, mac);
+    out[0] = mac[0];
+    out[1] = mac[1];
+    out[2] = mac[2];
+}
+
+static void secoc_protect(cfw_frame_t *f, uint16_t data_id, uint32_t *fv_last, uint32_t secured_len) {
+    uint32_t n = f->len, fv = *fv_last + 1u;
+    *fv_last = fv;
+    f->data[n] = (uint8_t)fv;
+    secoc_mac3(data_id, f->data, n, fv, &f->data[n + 1u]);
+    for (uint32_t i = n + 4u; i < CFW_MAX_DLC; ++i) f->data[i] = 0u;
+    f->len = (uint8_t)secured_len;
+}
+
+/* CFW_SECOC_OK (the authentic PDU is data[0..dlc)), _MAC_FAILED or _FRESHNESS_FAILED */
+static uint32_t secoc_verify(const uint8_t *data, uint32_t len) {
+    uint32_t n = fw.p.encoder.dlc;
+    if (data == NULL || len != fw.sec.len_rx) return CFW_SECOC_MAC_FAILED;
+    uint8_t pad = 0u;
+    for (uint32_t i = n + 4u; i < len; ++i) pad = (uint8_t)(pad | data[i]);
+    if (pad != 0u) return CFW_SECOC_MAC_FAILED;
+    uint64_t last = fw.sec.fv_rx, fv = (last & ~(uint64_t)0xFFu) | data[n];
+    if (fv <= last) fv += 0x100u;
+    if (fv - last > fw.p.secoc_window || fv > 0xFFFFFFFFu) return CFW_SECOC_FRESHNESS_FAILED;
+    uint8_t mac[3];
+    secoc_mac3(fw.p.secoc_data_id[0], data, n, (uint32_t)fv, mac);
+    uint8_t diff = (uint8_t)((mac[0] ^ data[n + 1u]) | (mac[1] ^ data[n + 2u]) | (mac[2] ^ data[n + 3u]));
+    if (diff != 0u) return CFW_SECOC_MAC_FAILED;
+    fw.sec.fv_rx = (uint32_t)fv;
+    return CFW_SECOC_OK;
 }
 
 /* ---- observers (controller/observers.py) ---- */
@@ -310,7 +484,8 @@ static int signal_fits(const cfw_signal_t *s, const cfw_message_t *m) {
            && s->scale != R(0.0);
 }
 
-static int message_fits(const cfw_message_t *m) { return m->dlc >= 2u && m->dlc <= CFW_MAX_DLC; }
+/* an authentic PDU is at most 8 bytes (its signals are packed in a 64-bit word) */
+static int message_fits(const cfw_message_t *m) { return m->dlc >= 2u && m->dlc <= 8u; }
 
 int cfw_init(const cfw_params_t *params) {
     fw.ready = 0u;
@@ -337,6 +512,7 @@ int cfw_init(const cfw_params_t *params) {
         if (!(p->ts_lo[i] < p->ts_hi[i]) || !(p->ref11_lo[i] < p->ref11_hi[i])) return CFW_ERR_BOUNDS;
     if (!(p->arm_phi > R(0.0)) || !(p->arm_x > R(0.0)) || !(p->arm_phi < p->trip_phi) || !(p->arm_x < p->trip_x))
         return CFW_ERR_ENVELOPE;
+    if (p->secoc > 1u || (p->secoc && (p->secoc_window < 1u || p->secoc_window > 255u))) return CFW_ERR_SECOC;
 
     fw.p = *p;
     for (int i = 0; i < 4; ++i) {
@@ -350,6 +526,17 @@ int cfw_init(const cfw_params_t *params) {
     for (int i = 0; i < 21; ++i) fw.x_obs.m[i] = i < 15 ? p->x_obs[i] : R(0.0);
     obs_reset(&fw.phi_obs, R(0.0));
     obs_reset(&fw.x_obs, R(0.0));
+
+    static const secoc_t no_secoc; /* all zero */
+    fw.sec = no_secoc;
+    if (p->secoc) {
+        aes128_expand(p->secoc_key, fw.sec.rk);
+        cmac_subkeys(fw.sec.rk, fw.sec.k1, fw.sec.k2);
+        fw.sec.len_rx = fd_length(p->encoder.dlc + 4u);
+        fw.sec.len_force = fd_length(p->force.dlc + 4u);
+        fw.sec.len_status = fd_length(p->status.dlc + 4u);
+    }
+    for (uint32_t i = 0; i < 16u; ++i) fw.p.secoc_key[i] = 0u; /* the expanded key is all the firmware keeps */
 
     crc_table_init();
     p01_check_init(&fw.enc_check, &p->encoder);
@@ -440,6 +627,17 @@ static void p01_end_cycle(p01_check_t *c) {
 uint32_t cfw_receive(uint32_t can_id, const uint8_t *data, uint32_t len, double t) {
     if (!fw.ready || can_id != fw.p.encoder.can_id) return CFW_RX_IGNORED;
     if (data == NULL) len = 0u;
+    if (fw.p.secoc) { /* refused before the E2E check: it breaks a run of good frames, as a CRC failure */
+        uint32_t auth = secoc_verify(data, len);
+        ++fw.tm.secoc_counts[auth];
+        if (auth != CFW_SECOC_OK) {
+            fw.tm.last_rx_status = CFW_RX_AUTH_FAILED;
+            ++fw.tm.frames_rejected;
+            fw.good_run = 0u;
+            return CFW_RX_AUTH_FAILED;
+        }
+        len = fw.p.encoder.dlc; /* the authentic PDU */
+    }
     uint32_t status;
     if (len != fw.p.encoder.dlc) {
         status = CFW_RX_BAD_LENGTH;
@@ -573,6 +771,10 @@ uint32_t cfw_tick(double now, const cfw_frame_t *rx, uint32_t n_rx, cfw_frame_t 
         fw.t_status = t + fw.p.status_period_s;
         fw.has_status = 1u;
         n = 2u;
+    }
+    if (fw.p.secoc) {
+        secoc_protect(&tx[0], fw.p.secoc_data_id[1], &fw.sec.fv_force, fw.sec.len_force);
+        if (n == 2u) secoc_protect(&tx[1], fw.p.secoc_data_id[2], &fw.sec.fv_status, fw.sec.len_status);
     }
     return n;
 }

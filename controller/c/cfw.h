@@ -3,7 +3,9 @@
  * The same firmware as controller/firmware.py, operation for operation: E2E check of EncoderAngle frames,
  * encoder decoding, cart-velocity estimate, HOICD / ESO observers, the four control laws with the T-S
  * memberships, saturation, the INIT / RUN / SAFE state machine, the ControllerStatus heartbeat and the
- * non-finite guard. No dynamic allocation, no I/O; one static state struct (a single instance per image).
+ * non-finite guard; with SecOC on (cfw_params_t.secoc), AUTOSAR SecOC on every frame: its own AES-128 and
+ * AES-CMAC (RFC 4493), the freshness values, the truncated MACs. No dynamic allocation, no I/O; one static
+ * state struct (a single instance per image).
  *
  * A board support package fills a cfw_params_t once (gains, observer matrices, frame layout: see
  * docs/firmware.md), calls cfw_init, then cfw_tick every control period with the frames received since the
@@ -22,8 +24,8 @@
 #endif
 typedef FW_FLOAT fw_real;
 
-#define CFW_ABI_VERSION 3u
-#define CFW_MAX_DLC 8u
+#define CFW_ABI_VERSION 4u
+#define CFW_MAX_DLC 64u /* a CAN FD frame's data (SecOC's secured PDUs are longer than 8 bytes) */
 #define CFW_MAX_TX 2u /* ForceCommand every tick, ControllerStatus every status period */
 
 /* states (ControllerStatus.State) */
@@ -61,6 +63,7 @@ typedef FW_FLOAT fw_real;
 #define CFW_E2E_WRONGSEQUENCE 0x07u
 #define CFW_RX_BAD_LENGTH 0x08u /* length is not the DLC: refused before the E2E check */
 #define CFW_RX_N_STATUS 9u
+#define CFW_RX_AUTH_FAILED 0x09u /* SecOC refused the frame (freshness or MAC): never reaches the E2E check */
 #define CFW_RX_IGNORED 255u /* another CAN ID */
 /* E2E_P01DataIDMode */
 #define CFW_DATAID_BOTH 0u
@@ -76,6 +79,11 @@ typedef FW_FLOAT fw_real;
 #define CFW_ERR_LAYOUT -4     /* a frame or signal layout does not fit its frame */
 #define CFW_ERR_BOUNDS -5     /* a T-S bound with min >= max */
 #define CFW_ERR_ENVELOPE -6   /* an envelope not positive, or the arm envelope not inside the trip envelope */
+#define CFW_ERR_SECOC -7      /* SecOC on with a window outside 1..255 */
+/* SecOC: counts of EncoderAngle authentication results (cfw_telemetry_t.secoc_counts) */
+#define CFW_SECOC_OK 0u
+#define CFW_SECOC_MAC_FAILED 1u
+#define CFW_SECOC_FRESHNESS_FAILED 2u
 
 /* One little-endian signal: raw = (payload >> shift) & ((1 << bits) - 1), phys = raw * scale + offset. */
 typedef struct {
@@ -129,6 +137,13 @@ typedef struct {
     cfw_signal_t phi, x, end_stop;                           /* EncoderAngle */
     cfw_signal_t force_n, mode;                              /* ForceCommand */
     cfw_signal_t st_state, st_crc, st_counter, st_timeouts, st_overruns, st_trip; /* ControllerStatus */
+    /* SecOC (bus/secoc.py's layout): secured PDU = authentic PDU | FV & 0xFF | MAC[0..2], zero-padded to the
+     * CAN FD length; MAC = AES-128-CMAC(key, DataID BE16 | authentic PDU | FV BE32) */
+    uint32_t secoc;            /* 1: on */
+    uint32_t secoc_window;     /* a received FV may lead the last accepted by at most this (1..255) */
+    uint16_t secoc_data_id[3]; /* encoder, force, status */
+    uint16_t pad2_;
+    uint8_t secoc_key[16];     /* AES-128 key (expanded at cfw_init; the BSP may clear its copy after) */
 } cfw_params_t;
 
 /* A CAN frame as the BSP hands it over (rx: with its arrival time) or receives it to send (tx). */
@@ -156,6 +171,8 @@ typedef struct {
     uint32_t arm_refusals;          /* ticks that would have armed with the measurement outside the arm envelope */
     uint32_t pad_;
     double t_trip;                  /* tick time of the trip (NaN: none) */
+    uint32_t secoc_counts[3];       /* EncoderAngle: CFW_SECOC_OK, _MAC_FAILED, _FRESHNESS_FAILED */
+    uint32_t pad2_;
 } cfw_telemetry_t;
 
 /* Check and take the parameters, reset every state. Returns CFW_OK or a CFW_ERR_*. */
@@ -177,6 +194,11 @@ fw_real cfw_law(fw_real x, fw_real x_dot, fw_real phi, fw_real phi_dot);
 
 /* The telemetry block (valid for the image's lifetime). */
 const cfw_telemetry_t *cfw_telemetry(void);
+
+/* AES-128 (FIPS-197) of one block, and AES-CMAC (RFC 4493) of msg[0..len), with the key schedule on the
+ * stack: what the SecOC path uses, exposed for tests against the standards' vectors. */
+void cfw_aes128_encrypt(const uint8_t key[16], const uint8_t in[16], uint8_t out[16]);
+void cfw_aes_cmac(const uint8_t key[16], const uint8_t *msg, uint32_t len, uint8_t mac[16]);
 
 /* sizeof of the ABI structs, for a host checking its mirror: 0 params, 1 frame, 2 telemetry, 3 fw_real. */
 uint32_t cfw_abi_size(uint32_t which);

@@ -216,8 +216,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                      "AES-128-CMAC (needs bus.fd and bus.secoc_key_file; docs/security.md)"),
         "secoc_key_file": Key("", str, _key_path, "", "the SecOC key: a file holding 32 hex digits, readable by "
                               "its owner only (chmod 600); a relative path is taken from the scenario file's folder"),
-        "secoc_window": Key(16, int, _in(1, 255), "", "SecOC freshness window: a frame's freshness value may lead "
-                            "the last accepted one by at most this", "frames"),
+        "secoc_window": Key(64, int, _in(1, 255), "", "SecOC freshness window: a frame's freshness value may lead "
+                            "the last accepted one by at most this (more frames lost in a row: no resynchronisation)",
+                            "frames"),
         "port": Key(43113, int, _in(1, 65535), "",
                     "udp_multicast: UDP port (two rigs on one machine need different ports)"),
         "latency_s": Key(50e-6, float, _in(0.0, 1.0), "", "driver and processing delay", "s"),
