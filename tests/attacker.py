@@ -76,22 +76,29 @@ def replay(frames: list[bytes]) -> Callable[[bytes], bytes]:
 class AttackChannel(Channel):
     """The channel model with a third node, ``attacker``: at each genuine ForceCommand inside the attack window
     it sends its payload right after it (same instant: the same ID, so the genuine one wins arbitration and the
-    forged one follows on the wire)."""
+    forged one follows on the wire). ``copies`` forged frames per genuine one; ``jam``: the genuine frames are
+    destroyed on the wire as well (they reach no receiver), so the plant hears the attacker only."""
 
-    def __init__(self, config, forge: Callable[[bytes], bytes], t_from: float, t_to: float, **kw) -> None:
+    def __init__(self, config, forge: Callable[[bytes], bytes], t_from: float, t_to: float, *, copies: int = 1,
+                 jam: bool = False, **kw) -> None:
         super().__init__(config, nodes=("plant", "controller", "attacker"), **kw)
-        self.forge, self.t_from, self.t_to = forge, t_from, t_to
+        self.forge, self.t_from, self.t_to, self.copies, self.jam = forge, t_from, t_to, copies, jam
         self.forged = 0
 
     def submit(self, t: float, msg, sender: str) -> None:
         genuine = bytes(msg.data)
         super().submit(t, msg, sender)
         if sender == "controller" and msg.arbitration_id == FORCE_ID and self.t_from <= t < self.t_to:
-            super().submit(t, data_frame(FORCE_ID, self.forge(genuine), t), "attacker")
-            self.forged += 1
+            if self.jam:
+                for _, f in self._node["controller"].heap:
+                    if f.msg is msg:
+                        f.dropped = True
+            for _ in range(self.copies):
+                super().submit(t, data_frame(FORCE_ID, self.forge(genuine), t), "attacker")
+                self.forged += 1
 
 
-def attack_link(forge: Callable[[bytes], bytes], t_from: float, t_to: float) -> type:
+def attack_link(forge: Callable[[bytes], bytes], t_from: float, t_to: float, **options) -> type:
     """A LockstepLink class whose channel has the attacker on it (for monkeypatching the master's link)."""
 
     class AttackLink(LockstepLink):
@@ -99,7 +106,7 @@ def attack_link(forge: Callable[[bytes], bytes], t_from: float, t_to: float) -> 
 
         def __init__(self, config=None, **kw) -> None:
             super().__init__(config, **kw)
-            self.channel = AttackChannel(config, forge, t_from, t_to, log=self.channel.log)
+            self.channel = AttackChannel(config, forge, t_from, t_to, log=self.channel.log, **options)
             AttackLink.last = self
 
         def advance(self, t: float):
@@ -117,3 +124,52 @@ def attack_link(forge: Callable[[bytes], bytes], t_from: float, t_to: float) -> 
             return out
 
     return AttackLink
+
+
+def udp_attack(port: int, kind: str, t_from: float, t_to: float, *, group: str, replay_log: str = "",
+               wait_s: float = 60.0) -> int:
+    """The attacker as a process of its own on the rig's udp_multicast group: it waits for the controller's
+    first ForceCommand (time 0 of the attack), then answers every genuine ForceCommand between ``t_from`` and
+    ``t_to`` with its own; returns how many it sent."""
+    import time
+
+    import can
+
+    rng = random.Random(kind)
+    frames = []
+    if kind == "replay":
+        with can.BLFReader(replay_log) as reader:
+            frames = [bytes(f.data) for f in reader if f.arbitration_id == FORCE_ID and not f.is_rx]
+    forge = {"forged": plain_forgery, "random_mac": random_mac_forgery(rng), "other_key": other_key_forgery(),
+             "bit_flip": bit_flip_forgery(rng), "replay": replay(frames[3000:] or [b""])}[kind]
+    sent = 0
+    with can.Bus(interface="udp_multicast", channel=group, port=port, fd=True) as bus:
+        t0 = None
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            msg = bus.recv(0.1)
+            if msg is None or msg.arbitration_id != FORCE_ID:
+                continue
+            now = time.monotonic()
+            if t0 is None:
+                t0, deadline = now, now + t_to + 0.5
+            if t_from <= now - t0 < t_to:
+                data = forge(bytes(msg.data))
+                bus.send(can.Message(arbitration_id=FORCE_ID, data=data, is_extended_id=False,
+                                     is_fd=len(data) > 8 or msg.is_fd, bitrate_switch=msg.is_fd))
+                sent += 1
+    return sent
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="an attacker on the rig's udp_multicast bus (tests only)")
+    parser.add_argument("--port", type=int, required=True)
+    parser.add_argument("--group", default="239.74.163.2")
+    parser.add_argument("--kind", default="forged")
+    parser.add_argument("--from", dest="t_from", type=float, default=3.0)
+    parser.add_argument("--to", dest="t_to", type=float, default=7.0)
+    parser.add_argument("--replay-log", default="")
+    args = parser.parse_args()
+    print(udp_attack(args.port, args.kind, args.t_from, args.t_to, group=args.group, replay_log=args.replay_log))

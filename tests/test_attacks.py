@@ -27,8 +27,9 @@ def _key(tmp_path: Path) -> Path:
     return path
 
 
-def _attacked_run(fmu_path, tmp_path, monkeypatch, forge, *, secoc: bool, duration: float = 9.0, name="run"):
-    link = attacker.attack_link(forge, T_FROM, T_TO)
+def _attacked_run(fmu_path, tmp_path, monkeypatch, forge, *, secoc: bool, duration: float = 9.0, name="run",
+                  t_to: float = T_TO, **options):
+    link = attacker.attack_link(forge, T_FROM, t_to, **options)
     monkeypatch.setattr(bus.channel, "LockstepLink", link)  # the master imports it when it builds the rig
     keys = ["bus.fd=true", "bus.secoc=true", f"bus.secoc_key_file={_key(tmp_path)}"] if secoc else []
     sc = load_scenario(None, ["run.progress=false", f"run.duration_s={duration}", *keys])
@@ -63,7 +64,8 @@ def _assert_refused_and_stable(r, forged: int) -> None:
     assert m["firmware"]["state"] == "run"
 
 
-@pytest.mark.parametrize("kind", ["forged", "random_mac", "other_key", "bit_flip"])
+@pytest.mark.parametrize("kind", ["forged", *(pytest.param(k, marks=pytest.mark.slow)  # about 1 s each
+                                              for k in ("random_mac", "other_key", "bit_flip"))])
 def test_with_secoc_every_attack_is_refused_and_the_controller_keeps_control(fmu_path, tmp_path, monkeypatch,
                                                                              kind):
     rng = random.Random(kind)
@@ -73,6 +75,7 @@ def test_with_secoc_every_attack_is_refused_and_the_controller_keeps_control(fmu
     _assert_refused_and_stable(r, forged)
 
 
+@pytest.mark.slow  # two 9 s runs
 def test_with_secoc_a_replay_of_an_earlier_runs_log_is_refused(fmu_path, tmp_path, monkeypatch):
     keys = ["bus.fd=true", "bus.secoc=true", f"bus.secoc_key_file={_key(tmp_path)}"]
     earlier = run_scenario(load_scenario(None, ["run.progress=false", "run.duration_s=9", *keys]),
@@ -83,3 +86,33 @@ def test_with_secoc_a_replay_of_an_earlier_runs_log_is_refused(fmu_path, tmp_pat
     # from t = 3 s on: the recorded frames of the same moments, valid MACs under the same key
     r, forged = _attacked_run(fmu_path, tmp_path, monkeypatch, attacker.replay(frames[3000:]), secoc=True)
     _assert_refused_and_stable(r, forged)
+
+
+def test_with_secoc_a_flood_of_forgeries_is_reported_as_bursts(fmu_path, tmp_path, monkeypatch):
+    rng = random.Random(7)
+    r, forged = _attacked_run(fmu_path, tmp_path, monkeypatch, attacker.random_mac_forgery(rng), secoc=True,
+                              copies=3)
+    m = r.metrics
+    assert forged == 12000 and m["stabilized"] is True
+    plant = m["secoc"]["plant"]
+    assert plant["mac_failed"] + plant["freshness_failed"] == forged
+    assert plant["bursts"] == 4000 and plant["longest_burst_frames"] == 3  # three refused after each genuine one
+    assert plant["first_burst_s"] == pytest.approx(T_FROM, abs=2e-3)
+
+
+def test_with_secoc_a_stream_of_forgeries_alone_is_no_command(fmu_path, tmp_path, monkeypatch):
+    """The attacker destroys the genuine commands for 0.5 s and sends its own: the driver applies none of them,
+    its watchdog zeroes the force (a denial of service SecOC cannot prevent, but no forged force is applied)."""
+    rng = random.Random(8)
+    r, forged = _attacked_run(fmu_path, tmp_path, monkeypatch, attacker.random_mac_forgery(rng), secoc=True,
+                              duration=4.0, t_to=T_FROM + 0.5, jam=True)
+    m = r.metrics
+    plant = m["secoc"]["plant"]
+    assert forged == 500 and plant["mac_failed"] == 500
+    assert plant["bursts"] == 1 and plant["longest_burst_frames"] == 500
+    assert m["watchdog_trips"] >= 1
+    t, u = r.trace["t"], r.trace["u_applied"]
+    watchdog = 0.02
+    after = [ui for ti, ui in zip(t, u) if T_FROM + watchdog + 2e-3 < ti < T_FROM + 0.5]
+    assert after and all(ui == 0.0 for ui in after)  # no force while only forged frames arrive
+    assert max(abs(ui) for ti, ui in zip(t, u) if T_FROM <= ti < T_FROM + 0.5) < 50.0  # never the attacker's
