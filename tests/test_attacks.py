@@ -108,11 +108,14 @@ def test_with_secoc_a_stream_of_forgeries_alone_is_no_command(fmu_path, tmp_path
                               duration=4.0, t_to=T_FROM + 0.5, jam=True)
     m = r.metrics
     plant = m["secoc"]["plant"]
-    assert forged == 500 and plant["mac_failed"] == 500
-    assert plant["bursts"] == 1 and plant["longest_burst_frames"] == 500
-    assert m["watchdog_trips"] >= 1
+    assert forged == 500 and m["watchdog_trips"] >= 1
     t, u = r.trace["t"], r.trace["u_applied"]
     watchdog = 0.02
-    after = [ui for ti, ui in zip(t, u) if T_FROM + watchdog + 2e-3 < ti < T_FROM + 0.5]
-    assert after and all(ui == 0.0 for ui in after)  # no force while only forged frames arrive
+    during = [ui for ti, ui in zip(t, u) if T_FROM + watchdog + 2e-3 < ti < T_FROM + 0.5]
+    assert during and all(ui == 0.0 for ui in during)  # no force while only forged frames arrive
     assert max(abs(ui) for ti, ui in zip(t, u) if T_FROM <= ti < T_FROM + 0.5) < 50.0  # never the attacker's
+    # 500 genuine frames lost in a row, more than the freshness window (64): the stream does not resynchronise,
+    # every later genuine command is refused for its freshness too, and the force stays zero (docs/security.md)
+    assert plant["mac_failed"] + plant["freshness_failed"] == forged + (4000 - 3500)
+    assert plant["bursts"] == 1 and plant["longest_burst_frames"] == forged + 500
+    assert all(ui == 0.0 for ti, ui in zip(t, u) if ti > T_FROM + watchdog + 2e-3)

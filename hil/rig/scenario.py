@@ -15,8 +15,8 @@ from typing import Any, Callable, Mapping, Sequence
 import can
 import tomli_w
 
-from bus.restbus import shipped_dbc_dir
 from bus.errors import ConfigError as BusConfigError
+from bus.restbus import shipped_dbc_dir
 from bus.secoc import load_key
 from controller.design import load_gains
 from controller.errors import ConfigError as GainsError
