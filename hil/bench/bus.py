@@ -3,21 +3,30 @@ the cost of wire faults on a whole run.
 
 All figures come from one run; ratios compare against cantools' own encode/decode measured alongside, and the
 faulty runs against the same run without faults. Target (fault confinement): a 10 s `hard` run at
-bus.bit_error_rate = 0.1 within 3x the wall time of the same run at 0.
+bus.bit_error_rate = 0.1 within 3x the wall time of the same run at 0. SecOC: protect and verify per frame in
+Python (bus.secoc) and in the C firmware (a tick with one secured EncoderAngle received, against the same tick
+without SecOC); target: a default run on CAN FD with SecOC within 1.3x the wall time of the default run.
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import can
 
 from bus.channel import Channel, ChannelConfig, LockstepLink
 from bus.codec import EncoderRx, EncoderTx, ForceRx, ForceTx, FrameLayout
+from bus.secoc import SecOCConfig, SecOCKey
 from bus.dbc import load_database
 from bus.timing import frame_bits
+from controller.cfirmware import CFirmware
+from controller.design import DesignConfig, cached_design
+from controller.firmware import Firmware
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
 
@@ -105,6 +114,67 @@ def _channel(n: int) -> tuple[float, float, float]:
     return clean, faulty, bits_us, tick_clean, tick_faulty
 
 
+#: A key for the benchmark only (its figures do not depend on the key).
+_BENCH_KEY = SecOCKey(bytes(range(16)))
+
+
+def _secoc_python(n: int) -> tuple[float, float]:
+    """Python's SecOC per frame: protect (FV, AES-CMAC, padding) and verify (freshness, AES-CMAC) of a
+    ForceCommand."""
+    layout = FrameLayout.load()
+    sec = SecOCConfig(key=_BENCH_KEY)
+    pdu = ForceTx(layout).pack(1.0, 0)
+    tx = sec.tx("ForceCommand", layout.force_dlc)
+    frames = [tx.protect(pdu) for _ in range(n)]
+    def protect(k: int) -> None:
+        sender = sec.tx("ForceCommand", layout.force_dlc)
+        for _ in range(k):
+            sender.protect(pdu)
+
+    def verify(k: int) -> None:
+        rx = sec.rx("ForceCommand", layout.force_dlc)
+        for i in range(k):
+            rx.verify(frames[i])
+    return _per_call_us(protect, n), _per_call_us(verify, n)
+
+
+def _secoc_firmware(cls: type, n: int, **kw) -> float:
+    """Per tick of ``cls`` (Firmware or CFirmware) with SecOC, less the same without: one EncoderAngle verified
+    and one ForceCommand protected (a ControllerStatus every 100 ticks too)."""
+    gains = cached_design(DesignConfig())
+    layout = FrameLayout.load()
+
+    def per_tick(secoc: SecOCConfig | None) -> float:
+        enc = EncoderTx(layout)
+        sender = secoc.tx("EncoderAngle", layout.encoder_dlc) if secoc is not None else None
+        frames = [enc.pack(0.01 * (i % 50), 0.0) for i in range(n)]
+        if sender is not None:
+            frames = [sender.protect(f) for f in frames]
+
+        def loop(k: int) -> None:
+            fw = cls(gains, clock=lambda: 0.0, secoc=secoc, **kw)
+            for i in range(k):
+                fw.receive(layout.encoder_id, frames[i], i * 1e-3)
+                fw.tick(i * 1e-3 + 5e-4)
+        return _per_call_us(loop, n)
+
+    return per_tick(SecOCConfig(key=_BENCH_KEY)) - per_tick(None)
+
+
+def _run_ratio(duration: float, repeat: int, key_file: str) -> tuple[float, float]:
+    """Best-of-``repeat`` loop wall time of the default run, without files: classical CAN, and CAN FD with SecOC."""
+    plain = load_scenario(None, ["run.progress=false", f"run.duration_s={duration}"])
+    secured = load_scenario(None, ["run.progress=false", f"run.duration_s={duration}", "bus.fd=true",
+                                   "bus.secoc=true", f"bus.secoc_key_file={key_file}"])
+    for sc in (plain, secured):
+        run_scenario(sc.with_overrides({"run.duration_s": 0.1}), None, record=False)  # warm the caches
+    best = [math.inf, math.inf]
+    for _ in range(repeat):
+        for i, sc in enumerate((plain, secured)):
+            best[i] = min(best[i], run_scenario(sc, None, record=False).metrics["wall_time_s"])
+    return best[0], best[1]
+
+
 def _faulty_runs(duration: float, repeat: int, rates: tuple[float, ...]) -> dict[float, tuple[float, dict]]:
     """Loop wall time of the `hard` scenario (no files) at each bit error rate, best of ``repeat`` interleaved
     rounds, and the metrics of the last round."""
@@ -162,6 +232,20 @@ def run(args: argparse.Namespace) -> int:
     per_ms = 2 * (ours / 2 + tick_clean + hop)
     print(f"bus share of one 1 ms control period (2 frames): {per_ms:.1f} us "
           f"= {per_ms / 1000 * 100:.1f}% of real time; at 25x real time the period has {1000 / 25:.0f} us")
+    protect, verify = _secoc_python(n)
+    py_tick = _secoc_firmware(Firmware, max(n // 4, 1000))
+    c_tick = _secoc_firmware(CFirmware, n)
+    print(f"SecOC, per frame in Python: protect {protect:.2f} us, verify {verify:.2f} us (AES-128-CMAC, "
+          f"cryptography); per firmware tick (one verified, one protected): Python +{py_tick:.2f} us, "
+          f"C firmware +{c_tick:.2f} us (its own AES and CMAC, through ctypes)")
+    with tempfile.TemporaryDirectory(prefix="cartpole-bench-") as tmp:
+        key = Path(tmp) / "secoc.key"
+        key.write_text("000102030405060708090a0b0c0d0e0f\n")
+        os.chmod(key, 0o600)
+        plain, secured = _run_ratio(args.duration, max(int(args.repeat), 1), str(key))
+    print(f"default scenario, {args.duration:g} s lockstep without files, loop wall time (best of {args.repeat}): "
+          f"classical CAN {plain * 1e3:.1f} ms, CAN FD + SecOC {secured * 1e3:.1f} ms, {secured / plain:.2f}x "
+          f"(target <= 1.3x): {'ok' if secured / plain <= 1.3 else 'MISSED'}")
     rates = (0.0, 2e-5, 1e-3, 0.02, 0.1)
     runs = _faulty_runs(args.duration, max(int(args.repeat), 1), rates)
     t0 = runs[0.0][0]
