@@ -129,7 +129,8 @@ def setup():
     return sc, plan, rig_messages(sc)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+# One seed in the README's test command, the other three in the slow set (about 15 s each on one core).
+@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in (1, 2, 3))])
 def test_no_response_time_exceeds_its_bound_over_random_phases(setup, seed):
     sc, plan, rig = setup
     for bitrate in (1_000_000, 500_000):
