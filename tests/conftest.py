@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import ctypes
+import math
 import os
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
+import can
 import pytest
 
 CS, ME = 1, 0  # fmi2CoSimulation, fmi2ModelExchange
@@ -182,3 +184,16 @@ def raw_fmu(fmu_path: Path, tmp_path: Path) -> Iterator[RawFmu]:
 def strict() -> bool:
     """:func:`strict_requested`: whether a test that needs an optional build must fail rather than skip."""
     return strict_requested()
+
+
+def channel_frame(can_id: int, data: bytes) -> can.Message:
+    """A classic base-ID data frame for the channel model's tests."""
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+def drain_channel(ch: Any) -> list:
+    """Every delivery a channel model still holds, in order (runs it to its end)."""
+    out = []
+    while (t := ch.next_event_time()) < math.inf:
+        out += ch.pop_due(t)
+    return out

@@ -13,19 +13,9 @@ from bus.channel import ERROR_FRAME_BITS, Channel, ChannelConfig, LockstepLink
 from bus.codec import RX_BAD_CRC, RX_COUNTER_SKIP, EncoderRx, EncoderTx, ForceTx, FrameLayout, usable
 from bus.timing import frame_bits
 from bus.errors import BusError, ConfigError
+from conftest import channel_frame as _msg, drain_channel as _drain
 
 LAYOUT = FrameLayout.load()
-
-
-def _msg(can_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
-
-
-def _drain(ch: Channel) -> list:
-    out = []
-    while (t := ch.next_event_time()) < math.inf:
-        out += ch.pop_due(t)
-    return out
 
 
 def test_arbitration_and_queueing_with_three_nodes() -> None:

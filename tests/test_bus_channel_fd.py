@@ -2,7 +2,6 @@
 FD frames on python-can buses and in the CAN logs."""
 from __future__ import annotations
 
-import math
 import random
 import shutil
 import subprocess
@@ -15,20 +14,10 @@ from bus.canlog import CanLogWriter
 from bus.channel import (BUS_OFF, ERROR_FRAME_BITS, ERROR_PASSIVE, Channel, ChannelConfig, ErrorFrame,
                          LockstepLink)
 from bus.errors import BusError, ConfigError
+from conftest import channel_frame as _msg, drain_channel as _drain
 from bus.timing import FD_LENGTHS, fd_frame_time_s, fd_phase_bits
 
 NOMINAL, DATA = 1_000_000, 4_000_000
-
-
-def _msg(can_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
-
-
-def _drain(ch: Channel) -> list:
-    out = []
-    while (t := ch.next_event_time()) < math.inf:
-        out += ch.pop_due(t)
-    return out
 
 
 def _fd(**kw: object) -> ChannelConfig:
