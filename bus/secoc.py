@@ -14,12 +14,20 @@ accepted whose low byte is FV_trunc), refuses it when it lies more than ``window
 non-zero padding); only a frame that passes both moves the last accepted FV on (``ok``). A refused frame is
 never handed on: the E2E check and the firmware's or motor driver's timeouts then act as for a lost frame.
 
-Keys: one AES-128 key, 32 hex digits in a file only its owner may read (:func:`load_key`). The key is held in
-a :class:`SecOCKey`, whose text forms never show it; no output of the rig carries it.
+Synchronisation: a receiver that has accepted nothing since it started or resumed an earlier run's FV (a node
+started after its sender), or has refused ``window`` frames in a row (a long outage), is out of step with its
+sender, whose FV may lead by more than the window. Such a receiver also tries the candidates up to
+:data:`SYNC_SPAN` x 256 frames ahead (one MAC each) and accepts a frame only when a second one verifies within
+the window above the first: a forged frame has to pass two MAC checks (the first among ``SYNC_SPAN``
+candidates), and a stream can only move forward. The frame that found the candidate is refused
+(``freshness_failed``), so a receiver joins on its sender's second frame. Between runs the nodes keep their FVs
+in a :class:`FreshnessStore`.
 """
 from __future__ import annotations
 
+import fcntl
 import hmac
+import json
 import os
 import stat
 from dataclasses import dataclass
@@ -44,6 +52,9 @@ DEFAULT_DATA_IDS = {"EncoderAngle": 0x5101, "ForceCommand": 0x5102, "ControllerS
 #: in a row than this and the stream does not resynchronise (every later FV is refused); 64 frames are 64 ms at
 #: 1 kHz, three times the firmware's timeout and the motor driver's watchdog, which act long before.
 DEFAULT_WINDOW = 64
+#: An out-of-step receiver searches this many candidate FVs 256 apart: it joins a stream up to 16,384 frames
+#: (16 s at 1 kHz) ahead of the last FV it accepted (0 at start), for 63 extra MACs per refused frame meanwhile.
+SYNC_SPAN = 64
 FV_MAX = 0xFFFFFFFF
 STATUS_NAMES = ("ok", "mac_failed", "freshness_failed")
 OK, MAC_FAILED, FRESHNESS_FAILED = range(3)
@@ -160,40 +171,80 @@ class SecOCTx:
 
 class SecOCRx:
     """The receiver's side of one message: ``verify`` returns the authentic PDU, or None for a refused frame
-    (counted in ``counts``: ok, mac_failed, freshness_failed)."""
+    (counted in ``counts``: ok, mac_failed, freshness_failed); out of step with its sender it synchronises as the
+    module docstring says."""
 
-    __slots__ = ("_mac", "fv", "window", "_n", "length", "counts", "_zeros")
+    __slots__ = ("_mac", "_fv", "window", "_n", "length", "counts", "_zeros", "_misses", "_pending", "_joined")
 
     def __init__(self, key: SecOCKey, data_id: int, authentic_length: int, window: int = DEFAULT_WINDOW) -> None:
         if isinstance(window, bool) or not isinstance(window, int) or not 1 <= window <= 255:
             raise ConfigError(f"bus.secoc_window must be an integer in [1, 255], got {window!r}")
         self._mac = _Mac(key, data_id)
-        self.fv = 0  # the last FV accepted
+        self._fv = 0  # the last FV accepted
+        self._joined = False  # a frame was accepted since the start or the last resume (fv set)
         self.window = window
         self._n = authentic_length
         self.length = secured_length(authentic_length)
         self._zeros = bytes(self.length - authentic_length - OVERHEAD_BYTES)
         self.counts = [0, 0, 0]
+        self._misses = 0   # frames refused since the last one accepted
+        self._pending = 0  # out of step: the FV a frame verified at by search, 0 for none
+
+    @property
+    def fv(self) -> int:
+        """The last FV accepted; set it to resume an earlier run's (the receiver is then out of step until it
+        accepts a frame)."""
+        return self._fv
+
+    @fv.setter
+    def fv(self, value: int) -> None:
+        self._fv, self._joined, self._misses, self._pending = value, False, 0, 0
 
     def verify(self, pdu: bytes) -> bytes | None:
         n = self._n
         if len(pdu) != self.length or pdu[n + OVERHEAD_BYTES:] != self._zeros:
-            self.counts[MAC_FAILED] += 1
-            return None
-        last = self.fv
+            return self._refuse(MAC_FAILED)
+        last = self._fv
         fv = (last & ~0xFF) | pdu[n]
         if fv <= last:
             fv += 0x100
-        if fv - last > self.window or fv > FV_MAX:
-            self.counts[FRESHNESS_FAILED] += 1
-            return None
         authentic = bytes(pdu[:n])
-        if not hmac.compare_digest(self._mac.truncated(authentic, fv), bytes(pdu[n + 1:n + OVERHEAD_BYTES])):
-            self.counts[MAC_FAILED] += 1
-            return None
-        self.fv = fv
+        mac = bytes(pdu[n + 1:n + OVERHEAD_BYTES])
+        if fv - last <= self.window and fv <= FV_MAX:
+            if hmac.compare_digest(self._mac.truncated(authentic, fv), mac):
+                return self._accept(fv, authentic)
+            status = MAC_FAILED
+        else:
+            status = FRESHNESS_FAILED
+        if self._joined and self._misses < self.window:
+            return self._refuse(status)
+        return self._synchronise(fv, authentic, mac, status)
+
+    def _synchronise(self, fv: int, authentic: bytes, mac: bytes, status: int) -> bytes | None:
+        """Out of step: the frame at the first candidate FV that verifies (beyond the window too); accepted when
+        it lies within the window above the previous frame found so."""
+        pending = self._pending
+        for j in range(SYNC_SPAN):
+            cand = fv + (j << 8)
+            if cand > FV_MAX:
+                break
+            if hmac.compare_digest(self._mac.truncated(authentic, cand), mac):
+                if pending and 0 < cand - pending <= self.window:
+                    return self._accept(cand, authentic)
+                self._pending = cand
+                return self._refuse(FRESHNESS_FAILED)
+        return self._refuse(status)
+
+    def _accept(self, fv: int, authentic: bytes) -> bytes:
+        self._fv, self._joined = fv, True
+        self._misses = self._pending = 0
         self.counts[OK] += 1
         return authentic
+
+    def _refuse(self, status: int) -> None:
+        self._misses += 1
+        self.counts[status] += 1
+        return None
 
     def status(self) -> dict[str, int]:
         return dict(zip(STATUS_NAMES, self.counts))
@@ -215,3 +266,82 @@ class SecOCConfig:
 
     def rx(self, message: str, authentic_length: int) -> SecOCRx:
         return SecOCRx(self.key, self.data_id(message), authentic_length, self.window)
+
+
+class FreshnessStore:
+    """The freshness values a node keeps between runs, as an ECU keeps them in non-volatile memory: without them
+    every run would start each FV at 0 again, and frames recorded in an earlier run under the same key would be
+    fresh to the next one (a replay). One JSON file beside the key file (``<key file>.fv.json``), a section per
+    node (``plant``, ``controller``), each value the last FV sent (``tx:<message>``) or accepted
+    (``rx:<message>``); the FVs are sent in clear on the bus, so the file holds nothing secret. Values only grow:
+    a save keeps the larger of the stored and the new value, under a lock, so two nodes on one machine can share
+    the file.
+    """
+
+    SUFFIX = ".fv.json"
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    @classmethod
+    def beside(cls, key_file: str | Path) -> "FreshnessStore":
+        return cls(str(key_file) + cls.SUFFIX)
+
+    def _read(self) -> dict[str, dict[str, int]]:
+        try:
+            text = self.path.read_text()
+        except FileNotFoundError:
+            return {}
+        except OSError as exc:
+            raise ConfigError(f"SecOC freshness file {str(self.path)!r}: cannot read it: {exc.strerror}") from None
+        try:
+            doc = json.loads(text)
+            ok = isinstance(doc, dict) and all(
+                isinstance(sec, dict) and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= FV_MAX
+                                              for v in sec.values()) for sec in doc.values())
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ConfigError(f"SecOC freshness file {str(self.path)!r} is not a JSON object of node sections of "
+                              f"FVs in [0, {FV_MAX}] (remove it only together with a new key: every FV would "
+                              f"start at 0 again)")
+        return doc
+
+    def load(self, node: str) -> dict[str, int]:
+        """The node's stored values ({} for a node or file never saved). A receiver resumes from the larger of
+        what it accepted and what the message's sender stored, when the sender shares the file (two nodes on one
+        machine): frames sent after the receiver stopped are then no more fresh than the rest.
+
+        Raises
+        ------
+        ConfigError
+            The file cannot be read or is not what :meth:`save` writes (naming the file).
+        """
+        doc = self._read()
+        values = dict(doc.get(node, {}))
+        for other, sec in doc.items():
+            for name, fv in sec.items():
+                if other != node and name.startswith("tx:"):
+                    rx = "rx:" + name[3:]
+                    values[rx] = max(values.get(rx, 0), fv)
+        return values
+
+    def check_writable(self) -> None:
+        """Refuse, before a run, a store the run could not save (naming the file)."""
+        target = self.path if self.path.exists() else self.path.parent
+        if not os.access(target, os.W_OK):
+            raise ConfigError(f"SecOC freshness file {str(self.path)!r} cannot be written (the node keeps its "
+                              f"FVs there between runs)")
+
+    def save(self, node: str, values: dict[str, int]) -> None:
+        """Merge ``values`` into the node's section (each the larger of stored and new), atomically."""
+        lock = Path(str(self.path) + ".lock")
+        with open(lock, "a") as lf:
+            fcntl.flock(lf, fcntl.LOCK_EX)
+            doc = self._read()
+            sec = doc.setdefault(node, {})
+            for name, fv in values.items():
+                sec[name] = max(int(fv), sec.get(name, 0))
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+            os.replace(tmp, self.path)

@@ -21,7 +21,8 @@ from bus.secoc import STATUS_NAMES as SECOC_STATUS_NAMES
 from controller import cbuild
 from controller.design import validate_gains
 from controller.errors import BuildError, FirmwareError
-from controller.firmware import ARM_PHI_RAD, ARM_X_M, TRIP_PHI_RAD, TRIP_X_M, Firmware, check_options
+from controller.firmware import (ARM_PHI_RAD, ARM_X_M, FRESHNESS_NAMES, TRIP_PHI_RAD, TRIP_X_M, Firmware,
+                                 check_options)
 from controller.laws import LAWS, OBSERVER_INITS, OBSERVERS, check_choice
 from controller.observers import Eso, Hoicd
 
@@ -86,6 +87,9 @@ ctypes_mirrors = _structs  # for another image of the same core (controller.pil:
 INIT_ERRORS = {**_INIT_ERRORS, -100: "a parameter image of the wrong size"}
 
 
+u32_3 = ctypes.c_uint32 * 3
+
+
 class Library:
     """A loaded C firmware image: its functions with their signatures, and the ctypes mirrors of its structs."""
 
@@ -117,6 +121,8 @@ class Library:
         dll.cfw_aes_cmac.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32, ctypes.c_char_p]
         dll.cfw_aes_cmac.restype = None
         dll.cfw_telemetry.argtypes, dll.cfw_telemetry.restype = [], ctypes.c_void_p
+        for name in ("cfw_secoc_freshness", "cfw_secoc_set_freshness"):
+            getattr(dll, name).argtypes, getattr(dll, name).restype = [ctypes.POINTER(u32_3)], None
         self.telemetry = t["Telemetry"].from_address(dll.cfw_telemetry())
         self.owner: list[Any] = [None]  # the CFirmware that initialised the image last
 
@@ -289,6 +295,18 @@ class CFirmware:
     def secoc_status(self) -> dict[str, int] | None:
         """EncoderAngle authentication results (ok, mac_failed, freshness_failed); None without SecOC."""
         return dict(zip(SECOC_STATUS_NAMES, self._tm.secoc_counts)) if self._secoc else None
+
+    def secoc_freshness(self) -> dict[str, int]:
+        """The SecOC freshness values to keep between runs (:class:`bus.secoc.FreshnessStore`)."""
+        fv = u32_3()
+        self._lib.dll.cfw_secoc_freshness(fv)
+        return dict(zip(FRESHNESS_NAMES, fv))
+
+    def restore_secoc_freshness(self, values: dict[str, int]) -> None:
+        """Resume the freshness values of an earlier run (names as :meth:`secoc_freshness` gives them)."""
+        if self._owner[0] is not self:
+            raise self._taken_over()
+        self._lib.dll.cfw_secoc_set_freshness(u32_3(*(values.get(n, 0) for n in FRESHNESS_NAMES)))
 
     def law_value(self, x: float, x_dot: float, phi: float, phi_dot: float) -> float:
         """The configured law at a state, evaluated by the C firmware (unsaturated)."""

@@ -46,6 +46,8 @@ TRIP_REASON_NAMES = ("none", "phi", "x", "phi+x")
 CART_VELOCITIES = ("auto", "hoicd", "difference")
 #: Default envelopes (docs/safety.md, "Interlocks", gives the reasons).
 TRIP_PHI_RAD, TRIP_X_M, ARM_PHI_RAD, ARM_X_M = math.pi / 2, 20.0, 0.4, 1.5
+#: The firmware's SecOC freshness values by name (last accepted, last sent), as a node keeps them between runs.
+FRESHNESS_NAMES = ("rx:EncoderAngle", "tx:ForceCommand", "tx:ControllerStatus")
 
 
 def check_options(*, law: str, observer: str, observer_init: str, cart_velocity: str, period_s: float,
@@ -259,6 +261,18 @@ class Firmware:
     def secoc_status(self) -> dict[str, int] | None:
         """EncoderAngle authentication results (ok, mac_failed, freshness_failed); None without SecOC."""
         return None if self._secure_rx is None else self._secure_rx.status()
+
+    def _secoc_ends(self) -> tuple[Any, ...]:
+        return self._secure_rx, self._secure_force, self._secure_status
+
+    def secoc_freshness(self) -> dict[str, int]:
+        """The SecOC freshness values to keep between runs (:class:`bus.secoc.FreshnessStore`)."""
+        return {name: end.fv for name, end in zip(FRESHNESS_NAMES, self._secoc_ends())}
+
+    def restore_secoc_freshness(self, values: dict[str, int]) -> None:
+        """Resume the freshness values of an earlier run (names as :meth:`secoc_freshness` gives them)."""
+        for name, end in zip(FRESHNESS_NAMES, self._secoc_ends()):
+            end.fv = values.get(name, 0)
 
     def counters(self) -> dict[str, Any]:
         """The firmware's counters and interlock state (metrics.json ``firmware``)."""

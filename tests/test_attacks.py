@@ -114,8 +114,12 @@ def test_with_secoc_a_stream_of_forgeries_alone_is_no_command(fmu_path, tmp_path
     during = [ui for ti, ui in zip(t, u) if T_FROM + watchdog + 2e-3 < ti < T_FROM + 0.5]
     assert during and all(ui == 0.0 for ui in during)  # no force while only forged frames arrive
     assert max(abs(ui) for ti, ui in zip(t, u) if T_FROM <= ti < T_FROM + 0.5) < 50.0  # never the attacker's
-    # 500 genuine frames lost in a row, more than the freshness window (64): the stream does not resynchronise,
-    # every later genuine command is refused for its freshness too, and the force stays zero (docs/security.md)
-    assert plant["mac_failed"] + plant["freshness_failed"] == forged + (4000 - 3500)
-    assert plant["bursts"] == 1 and plant["longest_burst_frames"] == forged + 500
-    assert all(ui == 0.0 for ti, ui in zip(t, u) if ti > T_FROM + watchdog + 2e-3)
+    # 500 genuine frames lost in a row, more than the freshness window (64): the receiver is out of step and
+    # synchronises by search (bus/secoc.py): the first genuine frame after the jam finds the FV, the second one is
+    # accepted, and the controller has the cart again (docs/security.md)
+    assert plant["mac_failed"] + plant["freshness_failed"] == forged + 1
+    assert plant["bursts"] == 1 and plant["longest_burst_frames"] == forged + 1
+    after = [ui for ti, ui in zip(t, u) if T_FROM + 0.5 + 5e-3 < ti]
+    assert after and sum(ui != 0.0 for ui in after) > 0.9 * len(after)
+    # it leans by about 0.1 rad meanwhile, and is upright again by the end of the run (0.5 s later)
+    assert abs(m["undershoot_phi_rad"]) < 0.3 and m["final_abs_phi_rad"] < 0.02

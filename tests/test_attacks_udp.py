@@ -27,15 +27,17 @@ def _node(side: str, port: int, out: Path, extra: list[str]) -> subprocess.Popen
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _attacked(tmp_path: Path, kind: str, secoc: bool, replay_log: str = "") -> dict:
+def _attacked(tmp_path: Path, kind: str, secoc: bool, replay_log: str = "", key: Path | None = None) -> dict:
     port = _free_port()
     if not _multicast_works(port):
         pytest.skip("no IP multicast on this machine's loopback (udp_multicast cannot connect two processes)")
     extra: list[str] = []
+    tmp_path.mkdir(parents=True, exist_ok=True)
     if secoc:
-        key = tmp_path / "secoc.key"
-        key.write_text(KEY_HEX)
-        os.chmod(key, 0o600)
+        key = key or tmp_path / "secoc.key"
+        if not key.exists():
+            key.write_text(KEY_HEX)
+            os.chmod(key, 0o600)
         extra = ["--set", "bus.fd=true", "--set", "bus.secoc=true", "--set", f"bus.secoc_key_file={key}"]
     attacker = subprocess.Popen([sys.executable, str(HERE / "attacker.py"), "--port", str(port), "--group",
                                  UDP_MULTICAST_GROUP, "--kind", kind, "--replay-log", replay_log],
@@ -64,11 +66,12 @@ def test_without_secoc_the_attacker_process_takes_the_cart(tmp_path):
 @pytest.mark.parametrize("kind", ["forged", "random_mac", "other_key", "bit_flip", "replay"])
 def test_with_secoc_the_attacker_process_is_refused(tmp_path, kind):
     replay_log = ""
-    if kind == "replay":  # an earlier run's log, under the same key
-        earlier = _attacked(tmp_path / "earlier", "random_mac", secoc=True)
+    key = tmp_path / "secoc.key"
+    if kind == "replay":  # an earlier run's log, under the same key file (the nodes keep their FVs beside it)
+        earlier = _attacked(tmp_path / "earlier", "random_mac", secoc=True, key=key)
         assert earlier["rc"] == {"plant": 0, "controller": 0}
         replay_log = str(tmp_path / "earlier" / "controller" / "can.blf")
-    r = _attacked(tmp_path, kind, secoc=True, replay_log=replay_log)
+    r = _attacked(tmp_path, kind, secoc=True, replay_log=replay_log, key=key)
     assert r["rc"] == {"plant": 0, "controller": 0}, r["out"]
     plant = r["metrics"]["plant"]
     assert plant["stabilized"] is True and r["forged"] > 2000

@@ -68,6 +68,7 @@ def test_python_and_c_firmware_agree_on_every_secured_frame(seed) -> None:
     layout = FrameLayout.load()
     enc = EncoderTx(layout)
     sender = sec.tx("EncoderAngle", layout.encoder_dlc)
+    sender.fv = (0, 3000, 200)[seed]  # the firmware starts in step with the sensor, or after it (out of step)
     # the plant's view of the controller's frames, checked with the Python receiver
     force_rx, status_rx = sec.rx("ForceCommand", layout.force_dlc), sec.rx("ControllerStatus", layout.status_dlc)
     rng = random.Random(seed)
@@ -75,9 +76,12 @@ def test_python_and_c_firmware_agree_on_every_secured_frame(seed) -> None:
     t = 0.0
     for k in range(2000):
         pdu = sender.protect(enc.pack(0.2 * math.sin(k / 40), 0.05 * math.cos(k / 90)))
-        # (rarely more than 8 frames in a row lost or refused: beyond the window of 8 the stream would not
-        # resynchronise, tests/test_secoc.py)
-        event = rng.choice(["good"] * 20 + ["flip", "replay", "stale", "other_key", "short", "lost", "pad"])
+        # (an outage loses 30 frames in a row: beyond the window of 8, the receiver synchronises by search)
+        event = rng.choice(["good"] * 40 + ["flip", "replay", "stale", "other_key", "short", "lost", "pad"] * 2
+                           + ["outage"])
+        if event == "outage":
+            for _ in range(30):
+                pdu = sender.protect(pdu[:7])
         if event == "flip":
             bad = bytearray(pdu)
             bad[rng.randrange(len(bad) - 1)] ^= 1 << rng.randrange(8)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import stat
 import subprocess
 import sys
@@ -16,8 +17,8 @@ import pytest
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 
 from bus.errors import ConfigError
-from bus.secoc import (DEFAULT_DATA_IDS, FRESHNESS_FAILED, MAC_FAILED, OK, SecOCKey, SecOCRx, SecOCTx, load_key,
-                       mac, secured_length)
+from bus.secoc import (DEFAULT_DATA_IDS, FRESHNESS_FAILED, MAC_FAILED, OK, SYNC_SPAN, SecOCKey, SecOCRx, SecOCTx,
+                       load_key, mac, secured_length)
 from hil.errors import ConfigError as ScenarioError
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
@@ -80,6 +81,42 @@ def test_secured_pdu_layout_and_the_independent_mac() -> None:
         assert pdu[:7] == authentic and pdu[7] == fv & 0xFF and pdu[11] == 0
         expected = rfc4493_cmac(key.secret(), (0x5101).to_bytes(2, "big") + authentic + fv.to_bytes(4, "big"))
         assert pdu[8:11] == expected[:3]
+
+
+def test_a_receiver_out_of_step_joins_on_two_frames_and_only_forward() -> None:
+    """A receiver started after its sender (or after a long outage) finds the FV among SYNC_SPAN candidates and
+    accepts the second frame that verifies within the window above the first; older frames never move it."""
+    key = SecOCKey(bytes.fromhex(KEY_HEX))
+    tx = SecOCTx(key, 7, 4)
+    tx.fv = 5000  # the sender has sent 5000 frames before the receiver starts: beyond the window of 16
+    rx = SecOCRx(key, 7, 4, window=16)
+    first, second, third = (tx.protect(bytes([i, 1, 2, 3])) for i in range(3))
+    assert rx.verify(first) is None and rx.counts == [0, 0, 1]  # FV 5001 found, not yet accepted
+    assert rx.verify(second) == second[:4] and rx.fv == 5002  # confirmed within the window
+    assert rx.verify(third) == third[:4] and rx.fv == 5003
+    # a frame found by search is confirmed only by one within the window above it
+    rx = SecOCRx(key, 7, 4, window=16)
+    far = SecOCTx(key, 7, 4)
+    far.fv = 9000
+    assert rx.verify(first) is None  # pending at 5001
+    assert rx.verify(far.protect(b"\x00\x01\x02\x03")) is None  # 9001: 4000 above, a new candidate instead
+    assert rx.verify(far.protect(b"\x00\x01\x02\x03")) is not None and rx.fv == 9002
+    # out of step after a long outage: the stream is found again, but an older frame never is
+    for _ in range(3000):
+        tx.protect(b"\x00\x00\x00\x00")
+    old = [tx.protect(bytes([9, 9, 9, i])) for i in range(2)]  # FV 6004, 6005: older than 9002
+    for _ in range(16):
+        assert rx.verify(b"\x00" * 8) is None  # 16 refused in a row: out of step
+    assert rx.verify(old[0]) is None and rx.verify(old[1]) is None and rx.fv == 9002
+    # beyond the search's reach (SYNC_SPAN x 256 frames) the stream is not found
+    rx = SecOCRx(key, 7, 4, window=16)
+    tx.fv = SYNC_SPAN * 256 + 100
+    assert all(rx.verify(tx.protect(b"\x01\x02\x03\x04")) is None for _ in range(5)) and rx.fv == 0
+    # a random MAC never passes, out of step or not
+    rng = random.Random(1)
+    rx = SecOCRx(key, 7, 4, window=16)
+    assert all(rx.verify(bytes([1, 2, 3, 4, rng.randrange(256)]) + rng.randbytes(3)) is None for _ in range(2000))
+    assert rx.counts[OK] == 0
 
 
 def test_freshness_is_rebuilt_across_the_truncation_and_old_frames_are_refused() -> None:
@@ -187,3 +224,37 @@ def test_a_secoc_run_every_frame_verified_independently_and_the_key_in_no_output
         content = p.read_bytes()
         assert not any(form in content for form in forms), p.name
     assert str(key) in (out / "scenario.toml").read_text()  # the file's name, not its content
+
+
+def test_the_freshness_store_keeps_fvs_between_runs_and_only_forward(tmp_path) -> None:
+    """A node resumes its FVs from the store beside the key file: an earlier run's frames are not fresh to the
+    next run's receiver, the sender goes on above them, and a receiver sharing the file with its sender also
+    refuses the frames sent after it stopped."""
+    from bus.secoc import FreshnessStore
+
+    key = SecOCKey(bytes.fromhex(KEY_HEX))
+    store = FreshnessStore.beside(tmp_path / "secoc.key")
+    assert store.path == tmp_path / "secoc.key.fv.json" and store.load("plant") == {}
+    tx, rx = SecOCTx(key, 7, 4), SecOCRx(key, 7, 4)
+    run1 = [tx.protect(bytes([i & 0xFF, 0, 0, 0])) for i in range(300)]
+    for pdu in run1[:250]:  # the receiver stops first: 50 frames it never saw
+        assert rx.verify(pdu) is not None
+    store.save("controller", {"tx:ForceCommand": tx.fv})
+    store.save("plant", {"rx:ForceCommand": rx.fv})
+    store.save("plant", {"rx:ForceCommand": 3})  # a save never moves a value back
+    assert json.loads(store.path.read_text()) == {"controller": {"tx:ForceCommand": 300},
+                                                  "plant": {"rx:ForceCommand": 250}}
+    # the next run: the receiver resumes at the sender's 300, not its own 250
+    assert store.load("plant") == {"rx:ForceCommand": 300}
+    tx2, rx2 = SecOCTx(key, 7, 4), SecOCRx(key, 7, 4)
+    tx2.fv, rx2.fv = store.load("controller")["tx:ForceCommand"], store.load("plant")["rx:ForceCommand"]
+    assert all(rx2.verify(pdu) is None for pdu in run1)  # a replay of every frame of run 1, in order
+    fresh = [tx2.protect(b"\x01\x02\x03\x04") for _ in range(3)]
+    assert all(rx2.verify(pdu) is not None for pdu in fresh) and rx2.fv == 303  # in step: each one accepted
+    # without the store both restart at 0, and the replay is taken for fresh: the attack the store stops
+    rx3 = SecOCRx(key, 7, 4)
+    assert sum(rx3.verify(pdu) is not None for pdu in run1) == 300
+    # a damaged store is refused by name
+    store.path.write_text('{"plant": {"rx:ForceCommand": -1}}')
+    with pytest.raises(ConfigError, match="secoc.key.fv.json"):
+        store.load("plant")

@@ -58,6 +58,9 @@ typedef struct {
     uint8_t rk[176];       /* AES-128 round keys */
     uint8_t k1[16], k2[16]; /* RFC 4493 subkeys */
     uint32_t fv_rx;        /* EncoderAngle: the last FV accepted */
+    uint32_t rx_misses;    /* EncoderAngle frames refused since the last one accepted */
+    uint32_t rx_pending;   /* out of step: the FV a frame verified at by search, 0 for none */
+    uint32_t rx_joined;    /* a frame was accepted since cfw_init or cfw_secoc_set_freshness */
     uint32_t fv_force, fv_status; /* the last FV sent */
     uint32_t len_rx, len_force, len_status; /* secured PDU lengths (CAN FD lengths) */
 } secoc_t;
@@ -338,22 +341,60 @@ static void secoc_protect(cfw_frame_t *f, uint16_t data_id, uint32_t *fv_last, u
     f->len = (uint8_t)secured_len;
 }
 
-/* CFW_SECOC_OK (the authentic PDU is data[0..dlc)), _MAC_FAILED or _FRESHNESS_FAILED */
-static uint32_t secoc_verify(const uint8_t *data, uint32_t len) {
-    uint32_t n = fw.p.encoder.dlc;
-    if (data == NULL || len != fw.sec.len_rx) return CFW_SECOC_MAC_FAILED;
-    uint8_t pad = 0u;
-    for (uint32_t i = n + 4u; i < len; ++i) pad = (uint8_t)(pad | data[i]);
-    if (pad != 0u) return CFW_SECOC_MAC_FAILED;
-    uint64_t last = fw.sec.fv_rx, fv = (last & ~(uint64_t)0xFFu) | data[n];
-    if (fv <= last) fv += 0x100u;
-    if (fv - last > fw.p.secoc_window || fv > 0xFFFFFFFFu) return CFW_SECOC_FRESHNESS_FAILED;
+/* Out of step with the sender (nothing accepted since cfw_init or a resumed FV, or secoc_window frames refused
+ * in a row), the receiver
+ * tries SECOC_SYNC_SPAN candidate FVs 256 apart and accepts a frame when a second one verifies within the window
+ * above the first (bus/secoc.py, SYNC_SPAN). */
+#define SECOC_SYNC_SPAN 64u
+
+static int secoc_mac_ok(const uint8_t *data, uint32_t n, uint64_t fv) {
     uint8_t mac[3];
     secoc_mac3(fw.p.secoc_data_id[0], data, n, (uint32_t)fv, mac);
     uint8_t diff = (uint8_t)((mac[0] ^ data[n + 1u]) | (mac[1] ^ data[n + 2u]) | (mac[2] ^ data[n + 3u]));
-    if (diff != 0u) return CFW_SECOC_MAC_FAILED;
+    return diff == 0u;
+}
+
+static uint32_t secoc_accept(uint64_t fv) {
     fw.sec.fv_rx = (uint32_t)fv;
+    fw.sec.rx_misses = 0u;
+    fw.sec.rx_pending = 0u;
+    fw.sec.rx_joined = 1u;
     return CFW_SECOC_OK;
+}
+
+static uint32_t secoc_refuse(uint32_t status) {
+    if (fw.sec.rx_misses < 0xFFFFFFFFu) ++fw.sec.rx_misses;
+    return status;
+}
+
+/* CFW_SECOC_OK (the authentic PDU is data[0..dlc)), _MAC_FAILED or _FRESHNESS_FAILED */
+static uint32_t secoc_verify(const uint8_t *data, uint32_t len) {
+    uint32_t n = fw.p.encoder.dlc;
+    if (data == NULL || len != fw.sec.len_rx) return secoc_refuse(CFW_SECOC_MAC_FAILED);
+    uint8_t pad = 0u;
+    for (uint32_t i = n + 4u; i < len; ++i) pad = (uint8_t)(pad | data[i]);
+    if (pad != 0u) return secoc_refuse(CFW_SECOC_MAC_FAILED);
+    uint64_t last = fw.sec.fv_rx, fv = (last & ~(uint64_t)0xFFu) | data[n];
+    if (fv <= last) fv += 0x100u;
+    uint32_t status;
+    if (fv - last <= fw.p.secoc_window && fv <= 0xFFFFFFFFu) {
+        if (secoc_mac_ok(data, n, fv)) return secoc_accept(fv);
+        status = CFW_SECOC_MAC_FAILED;
+    } else {
+        status = CFW_SECOC_FRESHNESS_FAILED;
+    }
+    if (fw.sec.rx_joined && fw.sec.rx_misses < fw.p.secoc_window) return secoc_refuse(status);
+    for (uint32_t j = 0u; j < SECOC_SYNC_SPAN; ++j) {
+        uint64_t cand = fv + ((uint64_t)j << 8);
+        if (cand > 0xFFFFFFFFu) break;
+        if (secoc_mac_ok(data, n, cand)) {
+            uint64_t pending = fw.sec.rx_pending;
+            if (pending != 0u && cand > pending && cand - pending <= fw.p.secoc_window) return secoc_accept(cand);
+            fw.sec.rx_pending = (uint32_t)cand;
+            return secoc_refuse(CFW_SECOC_FRESHNESS_FAILED);
+        }
+    }
+    return secoc_refuse(status);
 }
 
 /* ---- observers (controller/observers.py) ---- */
@@ -784,6 +825,21 @@ fw_real cfw_law(fw_real x, fw_real x_dot, fw_real phi, fw_real phi_dot) {
 }
 
 const cfw_telemetry_t *cfw_telemetry(void) { return &fw.tm; }
+
+void cfw_secoc_freshness(uint32_t fv[3]) {
+    fv[0] = fw.sec.fv_rx;
+    fv[1] = fw.sec.fv_force;
+    fv[2] = fw.sec.fv_status;
+}
+
+void cfw_secoc_set_freshness(const uint32_t fv[3]) {
+    fw.sec.fv_rx = fv[0];
+    fw.sec.fv_force = fv[1];
+    fw.sec.fv_status = fv[2];
+    fw.sec.rx_misses = 0u;
+    fw.sec.rx_pending = 0u;
+    fw.sec.rx_joined = 0u;
+}
 
 uint32_t cfw_abi_size(uint32_t which) {
     switch (which) {

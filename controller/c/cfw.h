@@ -200,6 +200,12 @@ const cfw_telemetry_t *cfw_telemetry(void);
 void cfw_aes128_encrypt(const uint8_t key[16], const uint8_t in[16], uint8_t out[16]);
 void cfw_aes_cmac(const uint8_t key[16], const uint8_t *msg, uint32_t len, uint8_t mac[16]);
 
+/* SecOC's freshness values, [0] the last EncoderAngle FV accepted, [1] and [2] the last ForceCommand and
+ * ControllerStatus FVs sent: read to keep them between runs (non-volatile memory on a target), and set after
+ * cfw_init to resume from them. */
+void cfw_secoc_freshness(uint32_t fv[3]);
+void cfw_secoc_set_freshness(const uint32_t fv[3]);
+
 /* sizeof of the ABI structs, for a host checking its mirror: 0 params, 1 frame, 2 telemetry, 3 fw_real. */
 uint32_t cfw_abi_size(uint32_t which);
 

@@ -17,6 +17,7 @@ estimates).
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ import numpy as np
 from bus.canbus import NO_BITRATE_INTERFACES, default_channel, open_bus, recv_until, rx_time
 from bus.channel import data_frame
 from bus.codec import FrameLayout, usable
+from bus.secoc import FreshnessStore
 from controller.firmware import STATE_RUN
 from controller.metrics import STABLE_WINDOW_S
 from hil.errors import ConfigError, HilError
@@ -169,6 +171,7 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         No valid ForceCommand within ``run.wait_s`` (``plant.start = "on_command"``).
     """
     io = make_ioboard(sc)
+    store = _resume_freshness(sc, "plant", io)
     params, start = plant_params_and_start(sc)
     with FmuPlant(fmu_path or build_fmu(), params=params, start=start) as plant:
         node = _Node("plant", sc, bus, out_dir, stop, {io.encoder_id})
@@ -185,6 +188,7 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
             interrupted = True
         finally:
             overflows = node.close_log()
+            _keep_freshness(store, "plant", io)
         wall = time.perf_counter() - wall0
     arrays = _arrays(node.rows)
     m = _response_metrics(arrays["t"], arrays["x"], arrays["phi"], interrupted)
@@ -207,6 +211,29 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
     inputs = {"t": np.asarray(loop.in_t if loop else []), "u": np.asarray(loop.in_u if loop else [])}
     files = node.finish(m, arrays)
     return NodeResult("plant", m, arrays, inputs, node.out_dir, files, interrupted)
+
+
+def _resume_freshness(sc: Scenario, side: str, end: Any) -> FreshnessStore | None:
+    """With SecOC, a node resumes its freshness values from the store beside the key file, so that no FV of an
+    earlier run is fresh again (docs/security.md); refused by name before the run when it cannot be kept."""
+    if not sc["bus.secoc"]:
+        return None
+    store = FreshnessStore.beside(sc["bus.secoc_key_file"])
+    store.check_writable()
+    end.restore_secoc_freshness(store.load(side))
+    return store
+
+
+def _keep_freshness(store: FreshnessStore | None, side: str, end: Any) -> None:
+    """Save the node's freshness values for its next run (also after Ctrl-C; a save that fails is reported: the
+    next run would take this run's frames for fresh)."""
+    if store is None:
+        return
+    try:
+        store.save(side, end.secoc_freshness())
+    except OSError as exc:
+        print(f"warning: SecOC freshness file {str(store.path)!r} not saved: {exc.strerror}; until it is, frames "
+              f"of this run replayed to the next are fresh (use a new key)", file=sys.stderr)
 
 
 def _plant_hold(node: _Node, io: Any, plant: Any) -> float:
@@ -406,6 +433,7 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
     enc_id = layout.encoder_id
     node = _Node("controller", sc, bus, out_dir, stop, {layout.force_id, layout.status_id})
     fw = make_firmware(sc, lambda: time.perf_counter() - node.perf0)
+    store = _resume_freshness(sc, "controller", fw)
     wall0 = time.perf_counter()
     loop: _ControllerLoop | None = None
     report: dict[str, Any] = {}
@@ -418,6 +446,7 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
         interrupted = True
     finally:
         overflows = node.close_log()
+        _keep_freshness(store, "controller", fw)
     started = loop.started if loop is not None else None
     wall = time.perf_counter() - wall0
     arrays = _arrays(node.rows)

@@ -61,6 +61,15 @@ class IoBoard:
             return self._secure_tx.protect(self._tx.pack(phi, x, end_stop))
         return self._tx.pack(phi, x, end_stop)
 
+    def secoc_freshness(self) -> dict[str, int]:
+        """The SecOC freshness values to keep between runs (:class:`bus.secoc.FreshnessStore`)."""
+        return {"tx:EncoderAngle": self._secure_tx.fv, "rx:ForceCommand": self._secure_rx.fv}
+
+    def restore_secoc_freshness(self, values: dict[str, int]) -> None:
+        """Resume the freshness values of an earlier run (names as :meth:`secoc_freshness` gives them)."""
+        self._secure_tx.fv = values.get("tx:EncoderAngle", 0)
+        self._secure_rx.fv = values.get("rx:ForceCommand", 0)
+
     def secoc_status(self) -> dict[str, Any] | None:
         """ForceCommand authentication: ok, mac_failed, freshness_failed, and the bursts of failures (None
         without SecOC)."""

@@ -217,7 +217,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "secoc_key_file": Key("", str, _key_path, "", "the SecOC key: a file holding 32 hex digits, readable by "
                               "its owner only (chmod 600); a relative path is taken from the scenario file's folder"),
         "secoc_window": Key(64, int, _in(1, 255), "", "SecOC freshness window: a frame's freshness value may lead "
-                            "the last accepted one by at most this (more frames lost in a row: no resynchronisation)",
+                            "the last accepted one by at most this (more refused in a row: the receiver joins the "
+                            "stream again by search)",
                             "frames"),
         "port": Key(43113, int, _in(1, 65535), "",
                     "udp_multicast: UDP port (two rigs on one machine need different ports)"),
