@@ -86,12 +86,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     """The program (``argv`` None: the process exits after it) or one command called in-process."""
     previous = signals.install()
     try:
-        return _main(list(sys.argv[1:] if argv is None else argv))
-    except KeyboardInterrupt:  # a signal before the command ran, or while it reported one
-        print("interrupted", file=sys.stderr)
+        try:
+            return _main(list(sys.argv[1:] if argv is None else argv))
+        except KeyboardInterrupt:  # a signal before the command ran, or while it reported one
+            print("interrupted", file=sys.stderr)
+            return signals.exit_status() or 130
+        finally:
+            signals.leave(previous, exiting=argv is None)
+    except KeyboardInterrupt:  # one more signal in the lines above, before leave held them: once a signal has
+        # interrupted no other one does until files are finished again, so this is the last one
         return signals.exit_status() or 130
-    finally:
-        signals.leave(previous, exiting=argv is None)
 
 
 def _main(argv: list[str]) -> int:

@@ -19,23 +19,25 @@ TERMINATING: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal
 _received: list[int] = []
 _deferring = 0
 _stopping = False  # a signal has interrupted and its files are not finished yet: later ones are only remembered
+_exiting = False  # the process is about to exit with its status decided: signals are only remembered
 
 
 def _handler(signum: int, frame: Any) -> None:
     global _stopping
     _received.append(signum)
-    if not _deferring and not _stopping:  # one raised while the loop unwinds from the first (before the files
-        # are finished in deferred) would lose them: until then later signals are only remembered
+    # one raised while the loop unwinds from the first (before the files are finished in deferred) would lose
+    # them: until then later signals are only remembered
+    if not _deferring and not _stopping and not _exiting:
         _stopping = True
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def install() -> dict[int, Any]:
     """Handle SIGINT, SIGTERM and SIGHUP as above (main thread only); returns the previous handlers."""
-    global _stopping
+    global _stopping, _exiting
     previous: dict[int, Any] = {}
     _received.clear()
-    _stopping = False
+    _stopping = _exiting = False
     if threading.current_thread() is threading.main_thread():
         for sig in TERMINATING:
             previous[sig] = signal.signal(sig, _handler)
@@ -45,7 +47,11 @@ def install() -> dict[int, Any]:
 def leave(previous: dict[int, Any], *, exiting: bool) -> None:
     """After a command: restore the previous handlers, or, when the process is about to exit, ignore the
     signals (its status is decided; Python resets its own handlers to the default action while it shuts down,
-    and a late Ctrl-C would then kill it with a traceback-less -2 instead of the status)."""
+    and a late Ctrl-C would then kill it with a traceback-less -2 instead of the status). From the call on, a
+    signal that was already pending when the handlers change is only remembered as well."""
+    global _exiting
+    if exiting:
+        _exiting = True
     if threading.current_thread() is not threading.main_thread():
         return
     for sig, handler in previous.items():
