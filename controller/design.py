@@ -340,7 +340,31 @@ def _matrix(doc: dict, dotted: str, rows: int, cols: int, source: str = "gains f
     if not ok:
         shape = f"{rows} x {cols}" if cols else f"{rows}"
         bound = f" with |value| <= {limit:g}" if math.isfinite(limit) else ""
-        raise ConfigError(f"{source}: key {dotted!r} must be {shape} finite numbers{bound}, got {str(node)[:60]}")
+        raise ConfigError(f"{source}: key {dotted!r} must be {shape} finite numbers{bound}, got {_shown(node)}")
+
+
+def _shown(node: Any, width: int = 60) -> str:
+    """A value for an error message, whole when short; a long list elided between whole items, with its length."""
+    text = json.dumps(node) if _jsonable(node) else repr(node)
+    if len(text) <= width:
+        return text
+    if isinstance(node, list):
+        head: list[str] = []
+        for item in node:
+            part = _shown(item, width // 2)
+            if len(", ".join(head + [part])) > width - 20:
+                break
+            head.append(part)
+        return "[" + ", ".join(head + [f"... ({len(node)} items)"]) + "]"
+    return text[:width // 2 - 3] + " ... " + text[-(width // 2 - 3):]
+
+
+def _jsonable(node: Any) -> bool:
+    try:
+        json.dumps(node)
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def validate_gains(doc: Any, source: str = "gains file", *, strict: bool = False) -> dict[str, Any]:

@@ -175,6 +175,19 @@ def test_bad_gains_files_are_refused_naming_the_file_and_the_field(tmp_path, tex
         load_scenario(None, [f"controller.gains={g}"])
 
 
+def test_a_long_value_in_a_gains_error_is_elided_between_whole_numbers(tmp_path):
+    doc = _gains_doc()
+    doc["lqr"]["K"] = [1.0 / 7.0 * (i + 1) for i in range(40)]  # 40 values of 17 digits: 4 expected
+    g = tmp_path / "bad-gains.json"
+    g.write_text(json.dumps(doc))
+    with pytest.raises(ConfigError) as info:
+        load_scenario(None, [f"controller.gains={g}"])
+    shown = str(info.value).split(", got ", 1)[1]
+    assert shown.endswith(", ... (40 items)]") and len(shown) <= 80
+    items = shown[1:].split(", ")[:-1]
+    assert items and [float(v) for v in items] == doc["lqr"]["K"][:len(items)]  # each one whole
+
+
 @pytest.mark.parametrize("content, pattern", [
     (b"[run]\nduration_s = 1.0 # \xe9t\xe9\n", r"not UTF-8 text"),
     (b"v = " + b"[" * 5000 + b"]" * 5000, r"invalid TOML|must be a \[section\] table"),

@@ -34,9 +34,16 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+#: Entries of a gains document that say how it was made, not what the gains are: the solver's wall time and the
+#: digest of the design's source files (a refactor of the design code that gives the same gains keeps the hash).
+GAINS_HASH_EXCLUDES = ("solve_time_s", "design_sources")
+
+
 def gains_hash(gains: Mapping[str, Any]) -> str:
-    """sha256 of the gains document in canonical JSON (sorted keys, no spaces)."""
-    return hashlib.sha256(json.dumps(gains, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    """sha256 of the gains document in canonical JSON (sorted keys, no spaces), without
+    :data:`GAINS_HASH_EXCLUDES`."""
+    doc = {k: v for k, v in gains.items() if k not in GAINS_HASH_EXCLUDES}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 @functools.lru_cache(maxsize=8)
