@@ -7,6 +7,7 @@ import json
 import os
 import random
 import stat
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ import can
 import cantools
 import pytest
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
+from scapy.contrib.automotive.autosar.secoc_canfd import SecOC_CANFD
 
 from bus.errors import ConfigError
 from bus.secoc import (DEFAULT_DATA_IDS, FRESHNESS_FAILED, MAC_FAILED, OK, SYNC_SPAN, SecOCKey, SecOCRx, SecOCTx,
@@ -189,6 +191,33 @@ def test_secoc_keys_are_checked_before_anything_runs(tmp_path: Path) -> None:
     assert KEY_HEX not in res.stderr + res.stdout
 
 
+class _RigSecOC(SecOC_CANFD):
+    """scapy's AUTOSAR SecOC CAN FD packet (authentic PDU | FV_trunc | 3 bytes of MAC) with the rig's MAC input:
+    the data ID, the PDU and the full FV; the key and FV are set on the class before each frame is parsed."""
+
+    key, fv, data_id = b"", 0, 0
+
+    @classmethod
+    def dispatch_hook(cls, s=None, *args, **kwargs):  # this class for every identifier (scapy's registry aside)
+        return cls
+
+    def get_secoc_key(self) -> bytes:
+        return type(self).key
+
+    def get_secoc_freshness_value(self) -> bytes:
+        return type(self).fv.to_bytes(4, "big")
+
+    def get_secoc_payload(self) -> bytes:
+        return type(self).data_id.to_bytes(2, "big") + bytes(self.pdu_payload)
+
+
+def _scapy_verifies(can_id: int, secured: bytes, data_id: int, fv: int) -> bool:
+    """scapy's check of one secured PDU (without the FD padding) at the FV the receiver rebuilt."""
+    _RigSecOC.key, _RigSecOC.fv, _RigSecOC.data_id = bytes.fromhex(KEY_HEX), fv, data_id
+    pkt = _RigSecOC(struct.pack(">IBBH", can_id, len(secured), 0x05, 0) + secured)  # CAN FD with BRS
+    return pkt.tfv == fv & 0xFF and pkt.secoc_verify()
+
+
 def test_a_secoc_run_every_frame_verified_independently_and_the_key_in_no_output(fmu_path, tmp_path):
     key = _key_file(tmp_path)
     out = tmp_path / "run"
@@ -214,7 +243,12 @@ def test_a_secoc_run_every_frame_verified_independently_and_the_key_in_no_output
         expected = rfc4493_cmac(bytes.fromhex(KEY_HEX), data_id.to_bytes(2, "big") + bytes(f.data[:n])
                                 + fv.to_bytes(4, "big"))
         assert bytes(f.data[n + 1:n + 4]) == expected[:3] and not any(f.data[n + 4:])
+        # and scapy's AUTOSAR SecOC CAN FD layer, given the rig's MAC input, verifies it
+        assert _scapy_verifies(f.arbitration_id, bytes(f.data[:n + 4]), data_id, fv)
         last_fv[f.arbitration_id] = fv
+    bad = bytearray(frames[0].data)
+    bad[0] ^= 1
+    assert not _scapy_verifies(frames[0].arbitration_id, bytes(bad[:11]), 0x5101, 1)  # the oracle can fail
     # the key in no output, in any form
     forms = [KEY_HEX.encode(), KEY_HEX.upper().encode(), bytes.fromhex(KEY_HEX)]
     files = [p for p in out.rglob("*") if p.is_file()]
