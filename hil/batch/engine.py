@@ -6,12 +6,63 @@ from __future__ import annotations
 
 import logging
 import os
+import stat
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Generator, Iterable, Iterator, Mapping, Sequence
 
 from distributed import Client, LocalCluster, as_completed
+from distributed.security import Security
 
 from hil.batch.worker import PrepareWorker
 from hil.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """The files of a ``tls://`` scheduler's client: the CA that signed the cluster's certificates, and this
+    client's certificate and private key (PEM), as Dask's ``Security`` takes them."""
+
+    ca: Path
+    cert: Path
+    key: Path
+
+    def check(self) -> None:
+        """Refuse, before anything runs, a file that is missing or unreadable, and a private key that group or
+        others may read (naming the option and the file)."""
+        for option, path in (("--tls-ca", self.ca), ("--tls-cert", self.cert), ("--tls-key", self.key)):
+            try:
+                st = os.stat(path)
+                with open(path, "rb") as f:
+                    head = f.read(64)
+            except OSError as exc:
+                raise ConfigError(f"{option} {str(path)!r}: {exc.strerror}") from None
+            if b"-----BEGIN" not in head:
+                raise ConfigError(f"{option} {str(path)!r} is not a PEM file")
+            if option == "--tls-key" and st.st_mode & 0o077:
+                raise ConfigError(f"{option} {str(path)!r} is open to group or others (mode "
+                                  f"{stat.S_IMODE(st.st_mode):04o}): a private key must be readable by its owner "
+                                  f"only (chmod 600)")
+
+    def security(self) -> Security:
+        return Security(tls_ca_file=str(self.ca), tls_client_cert=str(self.cert), tls_client_key=str(self.key),
+                        require_encryption=True)
+
+
+def check_options(scheduler: str | None, workers: int | None, tls: TlsFiles | None) -> None:
+    """Refuse, naming the option, a combination of cluster options that cannot work (before anything runs)."""
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if scheduler is not None and workers is not None:
+        raise ConfigError("--workers starts a local cluster; with --scheduler the cluster has its own workers")
+    is_tls = scheduler is not None and scheduler.startswith("tls://")
+    if is_tls and tls is None:
+        raise ConfigError(f"--scheduler {scheduler}: a tls:// scheduler needs --tls-ca, --tls-cert and --tls-key")
+    if tls is not None and not is_tls:
+        raise ConfigError(f"--tls-ca, --tls-cert and --tls-key are for a tls:// scheduler, not "
+                          f"{scheduler or 'the local cluster'}")
+    if tls is not None:
+        tls.check()
 
 
 class Engine:
@@ -19,18 +70,17 @@ class Engine:
 
     Parameters
     ----------
-    scheduler : address of an existing scheduler (``tcp://host:8786``); None starts a LocalCluster.
+    scheduler : address of an existing scheduler (``tls://host:8786``, or ``tcp://`` on a trusted network);
+        None starts a LocalCluster.
     workers : processes of the LocalCluster (default: one per core).
+    tls : the client's certificate files, needed by a ``tls://`` scheduler and only by one.
     plants : plant parameter sets whose gains each worker designs once (``{}`` = the default plant).
     """
 
     def __init__(self, *, scheduler: str | None = None, workers: int | None = None,
-                 plants: Sequence[Mapping[str, float]] = ({},)) -> None:
-        if workers is not None and workers < 1:
-            raise ConfigError(f"--workers must be >= 1, got {workers}")
-        if scheduler is not None and workers is not None:
-            raise ConfigError("--workers starts a local cluster; with --scheduler the cluster has its own workers")
-        self.scheduler = scheduler
+                 plants: Sequence[Mapping[str, float]] = ({},), tls: TlsFiles | None = None) -> None:
+        check_options(scheduler, workers, tls)
+        self.scheduler, self.tls = scheduler, tls
         self.workers = workers or default_workers()
         self.plants = plants
         self.cluster: LocalCluster | None = None
@@ -47,8 +97,9 @@ class Engine:
                                             silence_logs=logging.ERROR)
                 self.client = Client(self.cluster)
             else:
-                self.client = Client(self.scheduler, timeout=10)
-        except OSError as exc:
+                kw = {"security": self.tls.security()} if self.tls is not None else {}
+                self.client = Client(self.scheduler, timeout=10, **kw)
+        except (OSError, ValueError) as exc:  # ValueError: a certificate or key that does not load
             self.close()
             raise ConfigError(f"--scheduler {self.scheduler}: cannot connect: {exc}") from None
         self.client.register_plugin(PrepareWorker(self.plants))

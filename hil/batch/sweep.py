@@ -14,7 +14,7 @@ from typing import Any, Sequence
 import pyarrow as pa
 from tqdm import tqdm
 
-from hil.batch.engine import Engine
+from hil.batch.engine import Engine, TlsFiles, check_options
 from hil.batch.plots import write_report
 from hil.batch.results import Results, results_schema
 from hil.batch.spec import Run, Spec, expand, spec_toml
@@ -37,12 +37,15 @@ class SweepOutcome:
 
 
 def run_sweep(spec: Spec, out: Path, *, scheduler: str | None = None, workers: int | None = None,
-              resume: bool = False, progress: bool = True, engine: Engine | None = None) -> SweepOutcome:
+              resume: bool = False, progress: bool = True, engine: Engine | None = None,
+              tls: TlsFiles | None = None) -> SweepOutcome:
     """Validate every run, run the missing ones on Dask, write results, plots and summary.md into ``out``.
 
     ``engine``: an Engine already started (its workers are used as they are); by default one is started for
-    the sweep (``scheduler``, ``workers``) and closed at the end.
+    the sweep (``scheduler``, ``workers``, ``tls``) and closed at the end.
     """
+    if engine is None:
+        check_options(scheduler, workers, tls)
     runs = expand(spec)  # everything that can refuse the spec, before anything runs or is written
     probe = run_scenario(runs[0].scenario.with_overrides({"run.duration_s": 2e-3}), None, record=False)
     schema = results_schema(spec, runs, flatten_metrics(probe.metrics))
@@ -60,7 +63,8 @@ def run_sweep(spec: Spec, out: Path, *, scheduler: str | None = None, workers: i
     loop_wall = 0.0
     with contextlib.ExitStack() as stack:
         if engine is None and todo:  # the cluster is up (or reached) before anything is written
-            engine = stack.enter_context(Engine(scheduler=scheduler, workers=workers, plants=_plants(runs)))
+            engine = stack.enter_context(Engine(scheduler=scheduler, workers=workers, plants=_plants(runs),
+                                                tls=tls))
         out.mkdir(parents=True, exist_ok=True)
         (out / "sweep.toml").write_text(spec_toml(spec))
         bar = _bar(len(runs), len(runs) - len(todo), failed, progress)
