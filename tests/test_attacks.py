@@ -10,11 +10,14 @@ from pathlib import Path
 
 import can
 import pytest
+from rerun.chunk import RrdReader
 
 import attacker
 import bus.channel
+from hil.outputs.recorder import SECOC_BURSTS, SECOC_LOG
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
+from test_streamed_outputs import _read_all
 
 KEY_HEX = "3c9d2e7f0a1b4c5d6e7f8091a2b3c4d5"
 T_FROM, T_TO = 3.0, 7.0  # +100 N from t = 3 s for 4 s
@@ -119,6 +122,14 @@ def test_with_secoc_a_stream_of_forgeries_alone_is_no_command(fmu_path, tmp_path
     # accepted, and the controller has the cart again (docs/security.md)
     assert plant["mac_failed"] + plant["freshness_failed"] == forged + 1
     assert plant["bursts"] == 1 and plant["longest_burst_frames"] == forged + 1
+    # the burst in the recording: one point at its start, its length, and a warning line there
+    got = _read_all(tmp_path / "run" / "recording.rrd", [SECOC_BURSTS.entity])
+    ns, frames = got[SECOC_BURSTS.entity]
+    assert list(frames) == [forged + 1] and abs(ns[0] * 1e-9 - plant["first_burst_s"]) < 1e-6
+    text = RrdReader(str(tmp_path / "run" / "recording.rrd")).stream().collect().reader("sim_time") \
+        .select(f"{SECOC_LOG}:TextLog:text").to_arrow_table().to_pylist()
+    lines = [row[f"{SECOC_LOG}:TextLog:text"] for row in text if row[f"{SECOC_LOG}:TextLog:text"]]
+    assert len(lines) == 1 and f"{forged + 1} ForceCommand frames refused in a row" in lines[0][0]
     after = [ui for ti, ui in zip(t, u) if T_FROM + 0.5 + 5e-3 < ti]
     assert after and sum(ui != 0.0 for ui in after) > 0.9 * len(after)
     # it leans by about 0.1 rad meanwhile, and is upright again by the end of the run (0.5 s later)

@@ -12,6 +12,7 @@ from hil.outputs.recorder import (
     CAN_NODE_SERIES,
     LATENCY,
     RATE_WINDOW_S,
+    SECOC_BURSTS,
     SERIES,
     TRACE_COLUMNS,
     VIEWS,
@@ -139,7 +140,7 @@ def test_can_nodes_fault_confinement_at_the_ticks(faulty_run, recorded):
 
 
 def test_every_view_shows_one_quantity_and_every_shown_series_exists(recorded):
-    entities = {s.entity for s in SERIES} | {LATENCY.entity}
+    entities = {s.entity for s in SERIES} | {LATENCY.entity, SECOC_BURSTS.entity}  # (the last: SecOC runs only)
     shown = {e for v in VIEWS for e in v.entities if not e.endswith("/**")}
     assert shown <= entities
     for v in VIEWS:

@@ -11,7 +11,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -40,6 +40,8 @@ class RunBuffers:
         # each CAN node's fault confinement, as bus.channel.Channel.error_counter_history gives it (step series:
         # {node: {"t", "tec", "rec", "state"}}); None on a real bus, whose controllers keep their counters
         self.can_error_history: Mapping[str, Mapping[str, list]] | None = None
+        # SecOC: the plant's bursts of refused ForceCommand frames, (start time, frames in a row), after the run
+        self.secoc_bursts: list[tuple[float, int]] = []
         self._table: np.ndarray | None = None  # the rows read back from a writer's spool (:meth:`collect`)
 
     def stream_to(self, writer: Any) -> None:
@@ -208,6 +210,11 @@ CAN_NODE_SERIES = (
 )
 # Per-frame series (one value per delivered frame): (entity, legend, colour), the values from RunBuffers.
 LATENCY = Series("/bus/latency_us", "frame_latency", "frame latency (us)", (148, 103, 189))  # drawn as points
+# SecOC bursts (RunBuffers.secoc_bursts): a point at each burst's start, its value the frames refused in a row,
+# and a line of text there; drawn in the bus faults view.
+SECOC_BURSTS = Series("/bus/secoc_bursts", "secoc_bursts", "SecOC burst (ForceCommand frames refused in a row)",
+                      (0, 0, 0))
+SECOC_LOG = "/bus/secoc_log"
 
 VIEWS: tuple[View, ...] = (
     View("angle (rad)", ("/angle/true", "/angle/measured")),
@@ -220,8 +227,8 @@ VIEWS: tuple[View, ...] = (
     View("cart position (m)", ("/cart/x", "/cart/x_measured")),
     View("cart velocity (m/s)", ("/cart/x_dot", "/cart/x_dot_estimated")),
     View("bus traffic (frames/s)", ("/bus/rate/sent", "/bus/rate/delivered"), headroom=0.9, y_floor=0.0),
-    View("bus faults (cumulative frames)", ("/bus/frames_dropped", "/bus/frames_rejected"), legend="LeftTop",
-         y_min_span=5.0, y_floor=0.0),
+    View("bus faults (cumulative frames)", ("/bus/frames_dropped", "/bus/frames_rejected", SECOC_BURSTS.entity),
+         legend="LeftTop", y_min_span=5.0, y_floor=0.0),
     View("frame latency (us)", (LATENCY.entity,), y_floor=0.0),
     View("CAN node state (0 error active, 1 passive, 2 bus-off)", ("/can/state/**",), y_min_span=2.0, y_floor=0.0),
     View("CAN error counters (TEC, REC)", ("/can/counters/**",), legend="LeftTop", y_min_span=8.0, y_floor=0.0),
@@ -323,6 +330,8 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
     values.update((s.entity, v) for s, v in nodes)
     if buffers.frame_t:
         values[LATENCY.entity] = np.asarray(buffers.frame_latency, dtype=float) * 1e6
+    if buffers.secoc_bursts:
+        values[SECOC_BURSTS.entity] = np.asarray([n for _, n in buffers.secoc_bursts], dtype=float)
     rec = rr.RecordingStream(application_id, recording_id=recording_name)
     rec.save(str(path), default_blueprint=blueprint(values))
     if t.size == 0:  # interrupted before the first tick: an empty recording with its blueprint
@@ -337,8 +346,26 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
                 static=True)
         rec.send_columns(LATENCY.entity, indexes=[_time_column(np.asarray(buffers.frame_t, dtype=float))],
                          columns=rr.Scalars.columns(scalars=values[LATENCY.entity]))
+    _write_bursts(rec, buffers.secoc_bursts)
     _write_animation(rec, t, arrays["x"], arrays["phi"], pole_length)
     _close(rec)
+
+
+def _write_bursts(rec: Any, bursts: Sequence[tuple[float, int]]) -> None:
+    """The SecOC bursts: points (frames refused in a row) and a warning line each, at their start times."""
+    import rerun as rr  # only when a recording is written: rerun is a large import
+
+    if not bursts:
+        return
+    t = np.asarray([b[0] for b in bursts], dtype=float)
+    n = np.asarray([b[1] for b in bursts], dtype=float)
+    rec.log(SECOC_BURSTS.entity, rr.SeriesPoints(names=SECOC_BURSTS.legend, colors=[SECOC_BURSTS.color],
+                                                  marker_sizes=3.0), static=True)
+    rec.send_columns(SECOC_BURSTS.entity, indexes=[_time_column(t)], columns=rr.Scalars.columns(scalars=n))
+    rec.send_columns(SECOC_LOG, indexes=[_time_column(t)],
+                     columns=rr.TextLog.columns(text=[f"SecOC: {int(k)} ForceCommand frames refused in a row "
+                                                      f"(forged, replayed or damaged)" for k in n],
+                                                level=["WARN"] * len(n)))
 
 
 def _close(rec: Any) -> None:
@@ -476,10 +503,15 @@ class StreamedRecording:
         self._rec.send_columns(LATENCY.entity, indexes=[_time_column(t)], columns=rr.Scalars.columns(scalars=us))
         self._extend(LATENCY.entity, us)
 
-    def finish(self, can_error_history: Mapping[str, Mapping[str, list]] | None, t: np.ndarray) -> None:
-        """The CAN nodes' series at the ticks ``t`` of the whole run, the dashboard with its y ranges; closes the
-        file (with its footer)."""
+    def finish(self, can_error_history: Mapping[str, Mapping[str, list]] | None, t: np.ndarray,
+               secoc_bursts: Sequence[tuple[float, int]] = ()) -> None:
+        """The CAN nodes' series at the ticks ``t`` of the whole run, the SecOC bursts, the dashboard with its y
+        ranges; closes the file (with its footer)."""
         import rerun as rr  # only when a recording is written: rerun is a large import
+
+        _write_bursts(self._rec, secoc_bursts)
+        if secoc_bursts:
+            self._extend(SECOC_BURSTS.entity, np.asarray([n for _, n in secoc_bursts], dtype=float))
 
         for s, v in can_node_series(can_error_history, t) if t.size else []:
             self._rec.log(s.entity, rr.SeriesLines(names=s.legend, colors=[s.color]), static=True)

@@ -154,11 +154,14 @@ class _Node:
         self.log.stop()
         return self.log.overflows
 
-    def finish(self, metrics: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[Path]:
+    def finish(self, metrics: dict[str, Any], arrays: dict[str, np.ndarray],
+               secoc_bursts: list[tuple[float, int]] | None = None) -> list[Path]:
         if self.out_dir is None:
             return []
+        buffers = RunBuffers()
+        buffers.secoc_bursts = secoc_bursts or []
         with signals.deferred():  # a signal now is only remembered (hil.cli.main maps it): the files are finished
-            return outputs.write_run(self.out_dir, self.sc, arrays, RunBuffers(), metrics, record=True)
+            return outputs.write_run(self.out_dir, self.sc, arrays, buffers, metrics, record=True)
 
 
 def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None,
@@ -209,7 +212,7 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         m["secoc"] = {"plant": io.secoc_status()}
     m.update(_timing(node, wall, report))
     inputs = {"t": np.asarray(loop.in_t if loop else []), "u": np.asarray(loop.in_u if loop else [])}
-    files = node.finish(m, arrays)
+    files = node.finish(m, arrays, io.secoc_burst_list())
     return NodeResult("plant", m, arrays, inputs, node.out_dir, files, interrupted)
 
 

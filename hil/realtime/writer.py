@@ -35,7 +35,8 @@ flags ``B`` (extended, remote, error, rx, fd, brs, esi), DLC ``B``, data length 
 none), data ``8s``; kind 1, any other message (the channel model's error frames and bus-state changes), pickled:
 the offset to add to its timestamp ``d``, length ``I`` and the pickle; kind 2, the log's origin: ``d``; kind 3,
 values of a series: series ``B``, count ``B``, the values ``d`` each; kind 4, the end of the run's data for the
-recording (the CAN nodes' fault-confinement history, pickled): length ``I`` and the pickle.
+recording (the CAN nodes' fault-confinement history and the SecOC bursts, pickled): length ``I`` and the
+pickle.
 """
 from __future__ import annotations
 
@@ -231,11 +232,12 @@ class LogWriterProcess:
                 self.overflows = before
                 self.stream_overflows += max(rows, 1)
 
-    def finish(self, can_error_history: Any = None) -> None:
-        """The run's loop is over: the streams' last values, then the CAN nodes' history for the recording,
-        written even when the pipe is full (the loop no longer runs: this may wait for the child)."""
+    def finish(self, can_error_history: Any = None, secoc_bursts: Any = ()) -> None:
+        """The run's loop is over: the streams' last values, then the CAN nodes' history and the SecOC bursts for
+        the recording, written even when the pipe is full (the loop no longer runs: this may wait for the
+        child)."""
         self.flush_streams()
-        body = pickle.dumps(can_error_history, pickle.HIGHEST_PROTOCOL)
+        body = pickle.dumps({"can": can_error_history, "secoc_bursts": list(secoc_bursts)}, pickle.HIGHEST_PROTOCOL)
         data = memoryview(_END.pack(_KIND_END, len(body)) + body)
         if self._broken or self._stopped:
             return
@@ -542,10 +544,11 @@ class _Outputs:
             if self.recording is not None:
                 path = self.rrd_path
                 t = np.empty(0)
-                if self.history and self.spool:
+                end = self.history or {}
+                if end.get("can") and self.spool:
                     rows = np.fromfile(Path(self.spool) / "rows.f64", dtype="<f8") if self.rows else np.empty(0)
                     t = rows.reshape(-1, SERIES["rows"])[:, 0].copy()
-                self.recording.finish(self.history, t)
+                self.recording.finish(end.get("can"), t, end.get("secoc_bursts", ()))
                 with open(self.rrd_path, "rb") as f:  # rerun writes on its own thread and only logs its errors
                     f.seek(max(0, os.path.getsize(self.rrd_path) - 12))
                     if not f.read().startswith(b"RRF2FOOT"):

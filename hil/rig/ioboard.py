@@ -81,6 +81,13 @@ class IoBoard:
                 "longest_burst_frames": max((b[1] for b in self.secoc_bursts), default=0),
                 "first_burst_s": bursts[0][0] if bursts else None}
 
+    def secoc_burst_list(self) -> list[tuple[float, int]]:
+        """The bursts so far (start time, frames refused in a row), runs of at least :data:`SECOC_BURST_FRAMES`."""
+        if self._secure_rx is None:
+            return []
+        self._end_burst()
+        return [b for b in self.secoc_bursts if b[1] >= SECOC_BURST_FRAMES]
+
     def _end_burst(self) -> None:
         if self.secoc_failed_run:
             self.secoc_bursts.append((self._t_fail, self.secoc_failed_run))

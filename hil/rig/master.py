@@ -204,6 +204,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
         wall = time.perf_counter() - wall0
         rig_stats = _close(rig, log, loop)
         buffers.can_error_history = rig_stats.get("can_error_history")
+        buffers.secoc_bursts = rig.io.secoc_burst_list()
         arrays = buffers.arrays()
         metrics = outputs.compute_metrics(scenario, arrays, rig_stats, wall_time_s=wall, interrupted=interrupted)
         metrics["setup_time_s"] = wall0 - setup0
@@ -237,7 +238,8 @@ def _close(rig: Rig, log: Any, loop: "_Loop | None" = None) -> dict[str, Any]:
                 rig.link.flush_log()
                 if loop is not None and loop.streamed:
                     ch = rig.link.channel
-                    log.finish(ch.error_counter_history() if hasattr(ch, "error_counter_history") else None)
+                    log.finish(ch.error_counter_history() if hasattr(ch, "error_counter_history") else None,
+                               rig.io.secoc_burst_list())
             finally:
                 log.stop()
             if loop is not None and loop.streamed:
