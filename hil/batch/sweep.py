@@ -47,8 +47,7 @@ def run_sweep(spec: Spec, out: Path, *, scheduler: str | None = None, workers: i
     if engine is None:
         check_options(scheduler, workers, tls)
     runs = expand(spec)  # everything that can refuse the spec, before anything runs or is written
-    probe = run_scenario(runs[0].scenario.with_overrides({"run.duration_s": 2e-3}), None, record=False)
-    schema = results_schema(spec, runs, flatten_metrics(probe.metrics))
+    schema = results_schema(spec, runs, _metric_columns(runs))
     out = Path(out)
     results = Results(out, schema, resume=resume)
     known = {r.hash for r in runs}
@@ -92,6 +91,22 @@ def run_sweep(spec: Spec, out: Path, *, scheduler: str | None = None, workers: i
     if not interrupted:
         write_report(out, spec, table)
     return SweepOutcome(out, len(runs), len(todo), len(runs) - len(todo), failed, table, interrupted, loop_wall)
+
+
+def _metric_columns(runs: Sequence[Run]) -> dict[str, Any]:
+    """An example of every metrics column the runs give: the union, in order of first appearance, over 2 ms
+    probes of the first run with each combination of the swept text and true/false values (those change which
+    metrics a run has, such as ``restbus.dbc`` its ``restbus`` and latency entries; numbers change only values)."""
+    shapes: dict[tuple, Run] = {}
+    for r in runs:
+        shapes.setdefault(tuple((k, v) for k, v in sorted(r.values.items()) if isinstance(v, (str, bool))), r)
+    columns: dict[str, Any] = {}
+    for r in shapes.values():
+        probe = run_scenario(r.scenario.with_overrides({"run.duration_s": 2e-3}), None, record=False)
+        for k, v in flatten_metrics(probe.metrics).items():
+            if columns.get(k) is None:  # a first example that is None tells no type: a later one may
+                columns[k] = v
+    return columns
 
 
 def _plants(runs: Sequence[Run]) -> list[dict[str, float]]:
