@@ -8,6 +8,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -18,19 +20,46 @@ def _python(code: str, *args: str) -> str:
     return proc.stdout
 
 
-def test_run_help_imports_none_of_the_rig():
+HEAVY = ("numpy", "scipy", "can", "cantools", "fmpy", "pyarrow", "rerun", "dask", "cvxpy", "matplotlib",
+         "hil.rig.scenario")
+
+
+def _imported_by(argv: list[str], names: tuple[str, ...]) -> tuple[str, list[str]]:
+    """What `cartpole-hil ARGV` printed, and which of the modules NAMES it had imported when it exited."""
     out = _python("""
         import json, runpy, sys
-        sys.argv = ["cartpole-hil", "run", "--help"]
+        names = json.loads(sys.argv[2])
+        sys.argv = ["cartpole-hil", *json.loads(sys.argv[1])]
         try:
             runpy.run_module("hil.cli", run_name="__main__")
         except SystemExit:
             pass
-        heavy = ("numpy", "scipy", "can", "cantools", "fmpy", "pyarrow", "rerun", "hil.rig.scenario")
-        print(json.dumps([m for m in heavy if m in sys.modules]))
-    """)
-    assert "--junit" in out  # the whole help was printed
-    assert json.loads(out.strip().splitlines()[-1]) == []
+        print(json.dumps([m for m in names if m in sys.modules]))
+    """, json.dumps(argv), json.dumps(names))
+    text, _, last = out.strip().rpartition("\n")
+    return text, json.loads(last)
+
+
+@pytest.mark.parametrize("argv, shown", [
+    (["run", "--help"], "--junit"), (["plant", "--help"], "--junit"), (["controller", "--help"], "--overwrite"),
+    (["bus-analysis", "--help"], "--json"), (["paper", "--help"], "--workers"), (["bench", "--help"], "startup"),
+])
+def test_help_imports_none_of_the_rig(argv, shown):
+    text, heavy = _imported_by(argv, HEAVY)
+    assert shown in text  # the whole help was printed
+    assert heavy == []
+
+
+def test_a_benchmark_imports_only_its_own_module():
+    """`bench NAME --help` imports hil.bench.NAME and no other benchmark's module (they import the rig, Dask,
+    the design at their top); `bench --help` and an unknown name import none."""
+    from hil.bench.cli import BENCHMARKS
+
+    modules = tuple(f"hil.bench.{name}" for name in BENCHMARKS)
+    text, imported = _imported_by(["bench", "startup", "--help"], modules)
+    assert "--rounds" in text and imported == ["hil.bench.startup"]
+    for argv in (["bench", "--help"], ["bench", "nope"]):
+        assert _imported_by(argv, modules)[1] == [], argv
 
 
 def test_python_can_without_asammdf_then_an_mf4_log_that_asammdf_and_python_can_read(tmp_path):

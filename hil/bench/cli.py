@@ -2,6 +2,9 @@
 
 Figures are printed as absolute times and as ratios measured in the same run (the machines are shared and
 noisy, so only the ratios compare across runs).
+
+Only the named benchmark's module is imported, when its arguments are parsed: the modules import the rig, FMPy,
+Dask and cvxpy's design at their top, seconds that `bench --help` and a usage error need not wait for.
 """
 from __future__ import annotations
 
@@ -23,11 +26,23 @@ BENCHMARKS = {
 }
 
 
+class _OnDemand(argparse._SubParsersAction):
+    """The benchmarks' sub-parsers, each given its module's arguments only once it is selected (argparse calls
+    this with the benchmark's name and the rest of the command line, after checking the name is one of them)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[no-untyped-def]
+        name = values[0]
+        sub = self._name_parser_map[name]
+        if not getattr(sub, "_bench_arguments", False):
+            importlib.import_module(f"hil.bench.{name}").add_arguments(sub)
+            sub._bench_arguments = True  # type: ignore[attr-defined]
+        super().__call__(parser, namespace, values, option_string)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="bench_name", metavar="NAME", required=True)
+    sub = parser.add_subparsers(dest="bench_name", metavar="NAME", required=True, action=_OnDemand)
     for name, help_text in BENCHMARKS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        importlib.import_module(f"hil.bench.{name}").add_arguments(p)
+        sub.add_parser(name, help=help_text, description=help_text)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -7,10 +7,8 @@ import json
 import math
 from pathlib import Path
 
-from bus.analysis import delivery_bound_s
-from hil.outputs import files
-from hil.rig.scenario import load_scenario
-from hil.rig.wiring import bus_analysis, restbus_plan, rig_messages
+# The analysis and the scenario are imported in run, not here: the parser (--help, a usage error) needs neither,
+# and the scenario pulls in numpy, python-can and cantools, about a second.
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -27,6 +25,11 @@ def _us(seconds: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from bus.analysis import delivery_bound_s  # the analysis and the rig: see the note at the top
+    from hil.outputs import files
+    from hil.rig.scenario import load_scenario
+    from hil.rig.wiring import bus_analysis, restbus_plan, rig_messages
+
     sc = load_scenario(args.scenario, args.overrides)
     plan = restbus_plan(sc)
     result = bus_analysis(sc, plan)

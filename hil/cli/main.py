@@ -37,7 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("hil.cli.sweep", "run a sweep or Monte-Carlo study of scenario keys on Dask (results table, plots)"),
     "compare": ("hil.outputs.compare", "compare runs: metrics side by side, where their traces first differ, one viewer"),
     "paper": ("hil.paper.cli", "reproduce the paper's tables and figures and write report.md"),
-    "bench": ("hil.bench.cli", "run a benchmark: fmu, controller, bus, rig, realtime or sweep"),
+    "bench": ("hil.bench.cli", "run a benchmark: fmu, controller, bus, rig, realtime, pil, soak, startup or sweep"),
 }
 
 

@@ -12,11 +12,10 @@ import argparse
 import datetime as _dt
 from pathlib import Path
 
-from hil.cli.run import exit_code, header, table, timing_rows, verdict, verdict_lines
-from hil.outputs import rundir as outputs
-from hil.realtime import nodes
-from hil.rig.expect import junit_path
-from hil.rig.scenario import load_scenario
+from hil.cli.run import exit_code, header, junit_path, table, timing_rows, verdict, verdict_lines
+
+# The rig (the scenario, the run folder, the nodes) is imported in _run, not here, as in hil/cli/run.py: the
+# parser (--help, a usage error) needs none of it, and it pulls in numpy, python-can, cantools and FMPy.
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -35,6 +34,10 @@ add_arguments_controller = _common
 
 
 def _run(args: argparse.Namespace, side: str) -> int:
+    from hil.outputs import rundir as outputs  # the rig: see the note at the top
+    from hil.realtime import nodes
+    from hil.rig.scenario import load_scenario
+
     sc = load_scenario(args.scenario, args.overrides)
     nodes.refuse_in_process_bus(sc)
     out = args.out or Path("logs") / f"{_dt.datetime.now().strftime('%Y%m%d-%H%M%S-%f')}-{side}"

@@ -6,7 +6,6 @@ import time
 from pathlib import Path
 
 from hil.errors import ConfigError
-from hil.paper.reproduce import reproduce
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    # here, not at the top: it imports the rig, Dask, matplotlib and the design (seconds) that --help does not need
+    from hil.paper.reproduce import reproduce
+
     out = args.out or Path("logs") / time.strftime("paper-%Y%m%d-%H%M%S")
     results = reproduce(out, quick=args.quick, workers=args.workers, progress=args.progress)
     confirmed = sum(c["verdicts"]["paper"] == "confirmed" for c in results["claims"])
