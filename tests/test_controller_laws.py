@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from controller import fuzzy
-from controller.design import design
+from controller.design import cached_design
 from controller.laws import LAWS, OBSERVERS, make_law
 from controller.metrics import overshoot, settling_time, undershoot
 from controller.simulate import simulate_closed_loop
@@ -15,7 +15,7 @@ from plant_fmu.reference import PlantParams
 
 @pytest.fixture(scope="module")
 def gains():
-    return design()
+    return cached_design()  # the rig's default design, from the build cache (solved once)
 
 
 def test_unknown_law_is_a_config_error(gains):

@@ -1,7 +1,6 @@
 """Design: LQR against the paper, LMI solution independently checked, T-S model exactness, gains file."""
-import dataclasses
 import json
-import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +21,33 @@ from plant_fmu.reference import PlantParams, derivatives
 
 
 @pytest.fixture(scope="module")
-def doc():
-    return design()
+def solved_cache(tmp_path_factory):
+    """cached_design() of the default config into an empty cache: it solves (design()'s own document) and writes
+    the gains file; the document and the folder. The cache tests start from copies of the folder."""
+    cache = tmp_path_factory.mktemp("design-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CARTPOLE_HIL_CACHE", str(cache))
+        return cached_design(DesignConfig()), cache
+
+
+@pytest.fixture(scope="module")
+def doc(solved_cache):
+    """The default design (solved once for this module)."""
+    return solved_cache[0]
+
+
+@pytest.fixture(scope="module")
+def decay1():
+    """The design for decay rate 1/s (solved once for this module)."""
+    return design(DesignConfig(decay_rate=1.0))
+
+
+def _copy_of(solved_cache, tmp_path, monkeypatch):
+    """A fresh copy of the solved cache folder (tmp_path/cache), made the cache."""
+    cache = tmp_path / "cache"
+    shutil.copytree(solved_cache[1], cache)
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(cache))
+    return cache
 
 
 def test_lqr_gain_matches_paper_with_g_981(doc):
@@ -73,11 +97,10 @@ def test_every_rule_closed_loop_is_hurwitz(doc):
         assert np.linalg.eigvals(a - b @ k).real.max() < 0, m
 
 
-def test_decay_rate_is_certified():
-    doc = design(DesignConfig(decay_rate=1.0))
-    _, _, _, mats = _rule_matrices(doc)
+def test_decay_rate_is_certified(decay1):
+    _, _, _, mats = _rule_matrices(decay1)
     for m, (a, b) in enumerate(mats):
-        f = np.array(doc["ts"]["F"][m]).reshape(1, 2)
+        f = np.array(decay1["ts"]["F"][m]).reshape(1, 2)
         assert np.linalg.eigvals(a - b @ f).real.max() < -1.0 + 1e-6
 
 
@@ -141,15 +164,24 @@ def test_gains_file_round_trip_and_validation(doc, tmp_path):
         load_gains(path)
 
 
-def test_cached_design_keyed_by_config(tmp_path, monkeypatch):
-    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))
-    cfg = DesignConfig(phi_dot_max=3.0)
-    first = cached_design(cfg)
-    files = list(tmp_path.glob("gains-*.json"))
+def test_cached_design_keyed_by_config(solved_cache, decay1, tmp_path, monkeypatch):
+    """The solve into an empty cache wrote one file named by the config's digest; the same config then reads it
+    back (no solve) as the document solved; another config is solved (here design() returns that config's own
+    document, solved by the decay1 fixture) and written beside it."""
+    import controller.design as d
+
+    first, _ = solved_cache
+    cache = _copy_of(solved_cache, tmp_path, monkeypatch)
+    cfg = DesignConfig()
+    files = list(cache.glob("gains-*.json"))
     assert len(files) == 1 and cfg.digest() in files[0].name
-    assert cached_design(cfg) == first
-    other = cached_design(dataclasses.replace(cfg, phi_max=math.pi / 6))
-    assert other["version"] != first["version"] and len(list(tmp_path.glob("gains-*.json"))) == 2
+    solved = []
+    monkeypatch.setattr(d, "design", lambda c: solved.append(c) or decay1)
+    assert cached_design(cfg) == first and solved == []
+    other_cfg = DesignConfig(decay_rate=1.0)
+    other = cached_design(other_cfg)
+    assert solved == [other_cfg] and other["version"] != first["version"]
+    assert len(list(cache.glob("gains-*.json"))) == 2 and cached_design(other_cfg) == decay1 and len(solved) == 1
 
 
 def test_block_check_is_independent_of_the_constraint_builder(monkeypatch):
@@ -192,12 +224,11 @@ def test_lyapunov_decreases_on_the_blended_closed_loop_with_margin(doc):
         check_lyapunov(p, z_min, z_max, s, f * [0.5, 1.0], 0.0, n_points=2000)
 
 
-def test_decay_rate_certified_by_lyapunov_check():
+def test_decay_rate_certified_by_lyapunov_check(decay1):
     from controller.design import check_lyapunov
 
-    doc = design(DesignConfig(decay_rate=1.0))
-    p, z_min, z_max, _ = _rule_matrices(doc)
-    s, f = np.array(doc["ts"]["S"]), np.array(doc["ts"]["F"])
+    p, z_min, z_max, _ = _rule_matrices(decay1)
+    s, f = np.array(decay1["ts"]["S"]), np.array(decay1["ts"]["F"])
     assert check_lyapunov(p, z_min, z_max, s, f, 1.0) < 0
     with pytest.raises(DesignError, match="not decreasing"):
         check_lyapunov(p, z_min, z_max, s, f, 3.0)
@@ -221,30 +252,34 @@ def test_source_digest_covers_the_code_that_shapes_the_gains(tmp_path, monkeypat
     source_digest.cache_clear()
 
 
-def test_cached_design_keyed_by_design_sources(tmp_path, monkeypatch):
+def test_cached_design_keyed_by_design_sources(solved_cache, tmp_path, monkeypatch):
+    """The gains file of the solve is named by the design sources' digest too: edited design code (another
+    digest) solves again (design() here returns the solved document: what is checked is that it is called)."""
     import controller.design as d
 
-    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))
-    cfg = DesignConfig(phi_dot_max=3.0)
+    cache = _copy_of(solved_cache, tmp_path, monkeypatch)
+    cfg = DesignConfig()
     first = d.cached_design(cfg)
-    assert first["design_sources"] == d.source_digest()
+    assert first == solved_cache[0] and first["design_sources"] == d.source_digest()
     # edited design code (another digest) must not reuse the gains solved by the old code
     monkeypatch.setattr(d, "source_digest", lambda: "0123456789abcdef")
     solved = []
-    real_design = d.design
-    monkeypatch.setattr(d, "design", lambda c: solved.append(c) or real_design(c))
+    monkeypatch.setattr(d, "design", lambda c: solved.append(c) or first)
     d.cached_design(cfg)
-    assert solved == [cfg] and len(list(tmp_path.glob("gains-*.json"))) == 2
+    assert solved == [cfg] and len(list(cache.glob("gains-*.json"))) == 2
     d.cached_design(cfg)
     assert solved == [cfg]
 
 
-def test_design_command_writes_the_gains_the_rig_uses(tmp_path) -> None:
+def test_design_command_writes_the_gains_the_rig_uses(solved_cache, tmp_path, monkeypatch) -> None:
     """`cartpole-hil design` with no options designs for the rig's default region, so its gains.json reruns the
-    default scenario with the same gains."""
+    default scenario with the same gains (the rig's from a cache holding this module's solve of the default
+    config: the command solves on its own)."""
     import json
 
     from hil.cli.main import main
+
+    _copy_of(solved_cache, tmp_path, monkeypatch)
     from hil.rig.scenario import load_scenario
     from hil.rig.wiring import gains_for
 

@@ -7,7 +7,7 @@ import pytest
 import controller.firmware as firmware_module
 
 from bus.codec import MODE_RUN, MODE_SAFE, CodecConfig, EncoderTx, ForceRx, FrameLayout, StatusRx, usable
-from controller.design import design
+from controller.design import cached_design
 from controller.firmware import STATE_INIT, STATE_RUN, STATE_SAFE, Firmware
 from controller.laws import LAWS, OBSERVERS, make_law
 from controller.observers import Hoicd
@@ -18,7 +18,7 @@ DT = 1e-3
 
 @pytest.fixture(scope="module")
 def gains():
-    return design()
+    return cached_design()  # the rig's default design, from the build cache (solved once)
 
 
 class Clock:

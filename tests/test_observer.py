@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from controller.design import design
+from controller.design import cached_design
 from controller.observers import Eso, Hoicd, eso_input_gain, eso_rhs, hoicd_rhs
 from controller.simulate import simulate_closed_loop
 from controller.errors import ConfigError
@@ -80,7 +80,7 @@ def test_reset_and_validation():
 
 @pytest.fixture(scope="module")
 def errors():
-    gains = design()
+    gains = cached_design()  # the rig's default design, from the build cache (solved once)
     out = {}
     for observer in ("hoicd", "eso"):
         r = simulate_closed_loop("integrated", observer, gains=gains, duration=10.0)
