@@ -4,8 +4,9 @@ from __future__ import annotations
 import ctypes
 import math
 import os
+import subprocess
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import can
 import pytest
@@ -197,3 +198,23 @@ def drain_channel(ch: Any) -> list:
     while (t := ch.next_event_time()) < math.inf:
         out += ch.pop_due(t)
     return out
+
+
+@pytest.fixture
+def cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., subprocess.CompletedProcess]:
+    """`cartpole-hil ARGS...` called in this process (hil.cli.main.main, as the entry point calls it): its exit
+    code (a usage error's SystemExit included), stdout and stderr, as subprocess.run would give them. For the
+    checks of what a command says and returns; a fresh interpreter (seconds of imports per call) only where the
+    process itself is tested (the entry point, exit codes after a signal, a traceback on --debug)."""
+    from hil.cli.main import main
+
+    def call(*args: str) -> subprocess.CompletedProcess:
+        capsys.readouterr()
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse: --help, a usage error
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(["cartpole-hil", *args], code, out, err)
+
+    return call

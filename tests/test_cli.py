@@ -29,12 +29,19 @@ def test_help_in_a_fresh_interpreter_lists_every_command():
     assert all(name in res.stdout for name in COMMANDS)
 
 
-@pytest.mark.parametrize("args", [("run", "--bogus"), ("bench", "nope"), ("frobnicate",), ("run", "--set")])
-def test_usage_errors_are_one_line_with_exit_code_2(args):
-    res = _cli(*args)
+@pytest.mark.parametrize("args", [("run", "--bogus"), ("bench", "nope"), ("frobnicate",), ("run", "--set"),
+                                  ("bench", "rig", "--repeat", "x")])
+def test_usage_errors_are_one_line_with_exit_code_2(cli, args):
+    res = cli(*args)
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ")
+
+
+def test_a_usage_error_in_a_fresh_interpreter_is_exit_2():
+    res = _cli("run", "--bogus")
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and res.stderr.count("\n") == 1
+    assert "--bogus" in res.stderr
 
 
 def test_debug_shows_the_traceback():
@@ -47,18 +54,18 @@ def test_debug_works_after_the_command_too():
     assert res.returncode != 0 and "Traceback" in res.stderr and "ConfigError" in res.stderr
 
 
-def test_bad_input_is_exit_2_before_anything_is_written(tmp_path):
+def test_bad_input_is_exit_2_before_anything_is_written(cli, tmp_path):
     res = _cli("run", "--set", "run.duration_s=1e308", "--out", str(tmp_path / "never"))
     assert res.returncode == 2 and res.stderr.startswith("error: ") and res.stderr.count("\n") == 1
     assert "'run.duration_s'" in res.stderr and not (tmp_path / "never").exists()
-    res = _cli("run", "--out", "")
+    res = cli("run", "--out", "")
     assert res.returncode == 2 and "--out: must name a folder" in res.stderr
 
 
-def test_run_list_shows_every_key_with_its_range():
+def test_run_list_shows_every_key_with_its_range(cli):
     from hil.rig.scenario import SCHEMA
 
-    res = _cli("run", "--list")
+    res = cli("run", "--list")
     assert res.returncode == 0
     lines = res.stdout.splitlines()
     for section, keys in SCHEMA.items():

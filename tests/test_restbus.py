@@ -103,9 +103,9 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     (["restbus.exclude=['TorqueDataEngFlags', 'NoSuchMessage']"], ["'NoSuchMessage'", "restbus.exclude"]),
     (["restbus.payload=ones"], ["restbus.payload", "'ones'"]),
 ])
-def test_bad_restbus_refused_by_name_before_anything_runs(tmp_path, sets, words):
+def test_bad_restbus_refused_by_name_before_anything_runs(cli, tmp_path, sets, words):
     out = tmp_path / "run"
-    r = _cli("run", "restbus_ford", *[a for s in sets for a in ("--set", s)], "--out", str(out))
+    r = cli("run", "restbus_ford", *[a for s in sets for a in ("--set", s)], "--out", str(out))
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
@@ -114,7 +114,7 @@ def test_bad_restbus_refused_by_name_before_anything_runs(tmp_path, sets, words)
     assert not out.exists()
 
 
-def test_a_dbc_that_does_not_parse_and_a_long_message_are_refused(tmp_path):
+def test_a_dbc_that_does_not_parse_and_a_long_message_are_refused(cli, tmp_path):
     bad = tmp_path / "bad.dbc"
     bad.write_text('VERSION ""\nBO_ 12 Broken: 8 ECU1\n SG_ X : 0|8@1+ (1,0) [0|0] "" ECU2\nBO_ oops\n')
     with pytest.raises(ConfigError, match=r"restbus DBC '.*bad\.dbc' does not parse"):
@@ -122,7 +122,7 @@ def test_a_dbc_that_does_not_parse_and_a_long_message_are_refused(tmp_path):
     long = _write_dbc(tmp_path / "long.dbc", "BO_ 300 Long: 12 ECU1\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" ECU2\n")
     with pytest.raises(ConfigError, match=r"long\.dbc.*'Long' \(0x12c\) has 12 bytes"):
         load_plan(long)
-    r = _cli("run", "--set", f"restbus.dbc={str(bad)!r}", "--out", str(tmp_path / "o"))
+    r = cli("run", "--set", f"restbus.dbc={str(bad)!r}", "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "does not parse" in r.stderr
 
 

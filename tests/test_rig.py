@@ -191,7 +191,7 @@ def test_realtime_mode_paces_to_the_wall_clock(fmu_path):
     assert 0.0 <= m["lateness_p50_s"] <= m["lateness_p99_s"] <= m["lateness_max_s"]
 
 
-def test_bad_input_is_refused_before_anything_runs(tmp_path):
+def test_bad_input_is_refused_before_anything_runs(cli, tmp_path):
     out = tmp_path / "never"
     res = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--set", "bus.drop_rate=2", "--out", str(out)],
                          capture_output=True, text=True, timeout=60)
@@ -200,32 +200,30 @@ def test_bad_input_is_refused_before_anything_runs(tmp_path):
     assert not out.exists()
     bad = tmp_path / "gains.json"
     bad.write_text('{"lqr": {"K": [1, 2]}}')
-    res = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--set", f"controller.gains={bad}",
-                          "--out", str(out)], capture_output=True, text=True, timeout=60)
+    res = cli("run", "--set", f"controller.gains={bad}", "--out", str(out))
     assert res.returncode == 2 and len(res.stderr.splitlines()) == 1
     assert res.stderr.startswith("error: scenario key 'controller.gains': gains file") and "'lqr.K'" in res.stderr
     assert not out.exists()
 
 
-def test_a_finished_run_is_not_overwritten(default_run):
+def test_a_finished_run_is_not_overwritten(cli, default_run):
     before = (default_run.out_dir / "metrics.json").read_bytes()
-    res = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--out", str(default_run.out_dir)],
-                         capture_output=True, text=True, timeout=60)
+    res = cli("run", "--out", str(default_run.out_dir))
     assert res.returncode == 2 and "already holds a run" in res.stderr
     assert (default_run.out_dir / "metrics.json").read_bytes() == before
 
 
-def test_view_command_points_at_the_recording(default_run):
+def test_view_command_points_at_the_recording(cli, default_run):
     res = subprocess.run([sys.executable, "-m", "hil.cli", "view", "--print-command", str(default_run.out_dir)],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stdout.strip().endswith("recording.rrd")
-    res = subprocess.run([sys.executable, "-m", "hil.cli", "view", "/nonexistent"], capture_output=True, text=True)
+    res = cli("view", "/nonexistent")
     assert res.returncode == 2 and res.stderr.startswith("error: no recording at")
 
 
-def test_bench_rig_help():
-    res = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "rig", "--help"], capture_output=True,
-                         text=True, timeout=60)
+def test_bench_rig_help(cli):
+    """In this process (tests/test_startup.py runs a benchmark's --help in a fresh interpreter)."""
+    res = cli("bench", "rig", "--help")
     assert res.returncode == 0 and "--realtime-s" in res.stdout
 
 
