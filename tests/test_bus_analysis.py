@@ -117,9 +117,16 @@ def _simulate(msgs, offsets, bitrate, t_end):
     return worst
 
 
-def _bounds(msgs, bitrate):
-    r = response_times([AnalysedMessage(n, arbitration_key(i, False), p, b) for n, i, _, p, _, b in msgs], bitrate)
-    return {n: x.wcrt_s - IFS_BITS / bitrate for n, x in r.items()}  # to the end of EOF, as the channel delivers
+def _bounds(msgs, bitrate, names=None):
+    """The analysis's bound of each message (or of those named), to the end of EOF, as the channel delivers."""
+    return _bounds_of(tuple(msgs), bitrate, None if names is None else tuple(names))
+
+
+@functools.lru_cache(maxsize=None)
+def _bounds_of(msgs, bitrate, names):  # the same analysis for several tests: exact fractions, seconds each
+    r = response_times([AnalysedMessage(n, arbitration_key(i, False), p, b) for n, i, _, p, _, b in msgs], bitrate,
+                       names)
+    return {n: x.wcrt_s - IFS_BITS / bitrate for n, x in r.items()}
 
 
 @pytest.fixture(scope="module")
@@ -165,7 +172,7 @@ def test_critical_instant_reaches_the_bound(setup, target, lengths):
         else:
             offsets.append(0.02 + m[3] / 2)  # out of the way: after the busy period
     worst = _simulate(msgs, offsets, bitrate, 0.02)
-    bound = _bounds(_messages(plan, rig, lengths=lengths), bitrate)[target]
+    bound = _bounds(_messages(plan, rig, lengths=lengths), bitrate, [target])[target]
     measured = worst[target] + eps  # from the start of the critical instant
     assert measured <= bound + 1e-12
     if lengths == "actual":
