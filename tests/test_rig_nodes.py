@@ -200,9 +200,10 @@ def test_ctrl_c_mid_run_leaves_readable_files(fmu_path, tmp_path):
                              "--set", "run.duration_s=600", "--set", "run.progress=false"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
-    while not (out / "scenario.toml").exists() and time.time() < deadline:
+    blf = out / "can.blf"
+    # well into the loop: its frames are reaching the CAN log (the writer streams them, about 500 kB/s)
+    while not (blf.exists() and blf.stat().st_size > 50_000) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
-    time.sleep(2.0)  # well into the loop
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
