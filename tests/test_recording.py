@@ -41,11 +41,13 @@ def recorded(faulty_run):
     reader = RrdReader(str(faulty_run.out_dir / "recording.rrd")).stream().collect().reader("sim_time")
     entities = [s.entity for s in SERIES] + [LATENCY.entity] + [
         spec[1].format(node=node) for node in ("plant", "controller") for spec in CAN_NODE_SERIES]
+    cols = {entity: f"{entity}:Scalars:scalars" for entity in entities}
+    # one query of every column (a query per column costs about 0.2 s each); each column's rows are those where
+    # it is not null, as in a query of that column alone (the reader fills nothing in by default)
+    every = reader.select("sim_time", *cols.values()).to_arrow_table()
     out = {}
-    for entity in dict.fromkeys(entities):
-        col = f"{entity}:Scalars:scalars"
-        table = reader.select("sim_time", col).to_arrow_table()
-        table = table.filter(pc.invert(pc.is_null(table[col])))
+    for entity, col in cols.items():
+        table = every.filter(pc.invert(pc.is_null(every[col])))
         ns = table["sim_time"].cast("int64").to_numpy()
         values = np.array([v[0] for v in table[col].to_pylist()], dtype=float)
         out[entity] = ns, values
