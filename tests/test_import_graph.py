@@ -117,6 +117,12 @@ def cycles(edges) -> list[list[str]]:
     return found
 
 
+@pytest.fixture(scope="module")
+def edges() -> dict[tuple[str, str], list[str]]:
+    """project_edges(), read once for the module's tests (every source file parsed: about half a second)."""
+    return project_edges()
+
+
 def test_every_module_is_read():
     """The walk sees every package's modules (a moved folder cannot drop out of the check), and imports in
     functions count as much as those at the top."""
@@ -128,17 +134,16 @@ def test_every_module_is_read():
     assert "plant_fmu.toolchain" in imported_modules(ROOT / "bus" / "fast.py")
 
 
-def test_no_package_imports_one_above_it():
-    assert layering_violations(project_edges()) == []
+def test_no_package_imports_one_above_it(edges):
+    assert layering_violations(edges) == []
 
 
-def test_there_is_no_cycle_between_packages():
-    assert cycles(project_edges()) == []
+def test_there_is_no_cycle_between_packages(edges):
+    assert cycles(edges) == []
 
 
-def test_the_applications_are_on_top():
+def test_the_applications_are_on_top(edges):
     """Nothing but an application imports hil.paper or hil.bench, and they do not import each other."""
-    edges = project_edges()
     assert [e for e in edges if e[1] in APPLICATIONS] == []
 
 
@@ -148,9 +153,9 @@ def test_the_applications_are_on_top():
     (("hil", "hil.paper"), "hil imports hil.paper above it"),
     (("hil.paper", "hil.bench"), "hil.paper imports hil.bench above it"),
 ])
-def test_the_checks_catch_an_upward_import_and_a_cycle(edge, violation):
+def test_the_checks_catch_an_upward_import_and_a_cycle(edges, edge, violation):
     """The checks fail on the graph they guard against: an upward edge added to today's graph is named, and an
     edge back down closes a cycle that is found."""
-    edges = {**project_edges(), edge: ["planted"]}
-    assert any(v.startswith(violation) for v in layering_violations(edges))
-    assert cycles({**edges, (edge[1], edge[0]): ["planted"]})
+    planted = {**edges, edge: ["planted"]}
+    assert any(v.startswith(violation) for v in layering_violations(planted))
+    assert cycles({**planted, (edge[1], edge[0]): ["planted"]})
