@@ -94,6 +94,17 @@ def test_python_can_without_asammdf_then_an_mf4_log_that_asammdf_and_python_can_
     assert ids == [0x10 + i for i in range(20)]
 
 
+def test_the_writer_process_starts_without_asammdf_and_pandas():
+    """hil.realtime.writer is the writer process's entry point (python -m): it imports python-can as the CLI
+    does, without MF4 support (asammdf and pandas, most of a second) until a log is MF4."""
+    out = _python("""
+        import json, sys
+        import hil.realtime.writer
+        print(json.dumps(["asammdf" in sys.modules, "pandas" in sys.modules, "can" in sys.modules]))
+    """)
+    assert json.loads(out.strip().splitlines()[-1]) == [False, False, True]
+
+
 def test_a_program_that_imported_python_can_first_keeps_its_mf4_support():
     out = _python("""
         import can

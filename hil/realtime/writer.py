@@ -55,13 +55,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-import can
-import numpy as np
+from bus import pycan
 
-from bus.canlog import CanLogWriter
-from bus.errors import BusError
-from hil.errors import OutputError
-from hil.outputs import files
+# python-can without asammdf and pandas (0.8 s) until a log is MF4 (bus/pycan.py): this module is also the writer
+# process's entry point (python -m hil.realtime.writer), where nothing imported python-can before
+can = pycan.import_can()
+
+import numpy as np  # noqa: E402  (after python-can, above)
+
+from bus.canlog import CanLogWriter  # noqa: E402
+from bus.errors import BusError  # noqa: E402
+from hil.errors import OutputError  # noqa: E402
+from hil.outputs import files  # noqa: E402
 
 #: The pipe's capacity asked of the kernel (F_SETPIPE_SZ): about 10 s of the rig's CAN traffic at 1 kHz.
 PIPE_BYTES = 1 << 20
