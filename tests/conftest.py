@@ -8,8 +8,13 @@ import subprocess
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping
 
-import can
 import pytest
+
+from bus import pycan
+
+# python-can as the CLI imports it, without asammdf and pandas (most of a second in every test process) until a
+# log is MF4 (bus/pycan.py)
+can = pycan.import_can()
 
 CS, ME = 1, 0  # fmi2CoSimulation, fmi2ModelExchange
 
