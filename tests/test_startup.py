@@ -40,9 +40,9 @@ def _imported_by(argv: list[str], names: tuple[str, ...]) -> tuple[str, list[str
     return text, json.loads(last)
 
 
-@pytest.mark.parametrize("argv, shown", [
-    (["run", "--help"], "--junit"), (["plant", "--help"], "--junit"), (["controller", "--help"], "--overwrite"),
-    (["bus-analysis", "--help"], "--json"), (["paper", "--help"], "--workers"), (["bench", "--help"], "startup"),
+@pytest.mark.parametrize("argv, shown", [  # (controller: plant's module; bench: the test below)
+    (["run", "--help"], "--junit"), (["plant", "--help"], "--junit"), (["bus-analysis", "--help"], "--json"),
+    (["paper", "--help"], "--workers"),
 ])
 def test_help_imports_none_of_the_rig(argv, shown):
     text, heavy = _imported_by(argv, HEAVY)
@@ -58,8 +58,9 @@ def test_a_benchmark_imports_only_its_own_module():
     modules = tuple(f"hil.bench.{name}" for name in BENCHMARKS)
     text, imported = _imported_by(["bench", "startup", "--help"], modules)
     assert "--rounds" in text and imported == ["hil.bench.startup"]
-    for argv in (["bench", "--help"], ["bench", "nope"]):
-        assert _imported_by(argv, modules)[1] == [], argv
+    text, imported = _imported_by(["bench", "--help"], modules + HEAVY)
+    assert "startup" in text and imported == []
+    assert _imported_by(["bench", "nope"], modules)[1] == []
 
 
 def test_python_can_without_asammdf_then_an_mf4_log_that_asammdf_and_python_can_read(tmp_path):
