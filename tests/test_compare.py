@@ -17,9 +17,10 @@ from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "hil.cli", "compare", *args], capture_output=True, text=True,
-                          timeout=120)
+@pytest.fixture
+def compare(cli):
+    """`cartpole-hil compare ARGS...` in this process (the last test runs it in a fresh interpreter)."""
+    return lambda *args: cli("compare", *args)
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +36,9 @@ def runs(fmu_path, tmp_path_factory):
     return out
 
 
-def test_first_difference_of_two_seeds_and_equal_seeds(runs):
+def test_first_difference_of_two_seeds_and_equal_seeds(compare, runs):
     a, b, same = runs["a/seed1"], runs["seed2"], runs["b/seed1"]
-    res = _cli(str(a), str(b), str(same), "--no-view")
+    res = compare(str(a), str(b), str(same), "--no-view")
     assert res.returncode == 0, res.stderr
     ta, tb = read_trace(a / "trace.csv"), read_trace(b / "trace.csv")
     # independent reference: the first row where any column differs, and the columns that differ there
@@ -57,9 +58,9 @@ def test_first_difference_of_two_seeds_and_equal_seeds(runs):
         assert float(row[6]) == pytest.approx(np.abs(tb[c] - ta[c]).max(), rel=1e-2)
 
 
-def test_every_metric_side_by_side_with_its_difference(runs):
+def test_every_metric_side_by_side_with_its_difference(compare, runs):
     a, b = runs["a/seed1"], runs["seed2"]
-    res = _cli(str(a), str(b), "--no-view", "--wide")
+    res = compare(str(a), str(b), "--no-view", "--wide")
     ma, mb = (json.loads((p / "metrics.json").read_text()) for p in (a, b))
     rows = {ln.split()[0]: ln.split() for ln in res.stdout.splitlines() if ln.split()}
 
@@ -78,10 +79,10 @@ def test_every_metric_side_by_side_with_its_difference(runs):
     assert float(lat[3]) == pytest.approx(mb["latency_mean_s"] - ma["latency_mean_s"], rel=1e-5)
 
 
-def test_runs_open_as_distinct_recordings_in_one_viewer(runs):
+def test_runs_open_as_distinct_recordings_in_one_viewer(compare, runs):
     """Two runs whose folders share a name (so their recording ids) still open as two recordings."""
     a, b, same = runs["a/seed1"], runs["seed2"], runs["b/seed1"]
-    res = _cli(str(a), str(b), str(same), "--web", "--print-command")
+    res = compare(str(a), str(b), str(same), "--web", "--print-command")
     assert res.returncode == 0, res.stderr
     cmd = res.stdout.strip().splitlines()[-1].split()
     assert "--serve-web" in cmd and cmd[cmd.index("--bind") + 1] == "127.0.0.1"
@@ -114,8 +115,8 @@ def test_interpolates_onto_the_reference_ticks_when_the_rates_differ():
     (("one",), "compare needs at least two run folders"),
     (("/nonexistent-a", "/nonexistent-b", "--no-view"), "run folder '/nonexistent-a' does not exist"),
 ])
-def test_bad_input_is_one_error_line(args, message):
-    res = _cli(*args)
+def test_bad_input_is_one_error_line(compare, args, message):
+    res = compare(*args)
     assert res.returncode == 2 and res.stderr.startswith(f"error: {message}") and len(res.stderr.splitlines()) == 1
 
 
@@ -126,11 +127,11 @@ def _flat(d, prefix=""):
     return out
 
 
-def test_tables_fit_120_columns_with_long_values_elided_in_the_middle(runs):
+def test_tables_fit_120_columns_with_long_values_elided_in_the_middle(compare, runs):
     """The default tables are at most 120 wide; a long value (the FMU's sha256, from metrics.json) shows as its
     own start and end around '...'; --wide prints it whole."""
     a, b = runs["a/seed1"], runs["seed2"]
-    narrow, wide = _cli(str(a), str(b), "--no-view"), _cli(str(a), str(b), "--no-view", "--wide")
+    narrow, wide = compare(str(a), str(b), "--no-view"), compare(str(a), str(b), "--no-view", "--wide")
     assert narrow.returncode == 0 and wide.returncode == 0, narrow.stderr + wide.stderr
     flat = _flat(json.loads((a / "metrics.json").read_text()))
     long_values = {k: v for k, v in flat.items() if isinstance(v, str) and len(v) > 40}
