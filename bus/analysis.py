@@ -31,7 +31,7 @@ from fractions import Fraction
 from typing import Iterable
 
 from bus.errors import ConfigError
-from bus.timing import IFS_BITS
+from bus.timing import IFS_BITS, fd_worst_case_phase_bits
 
 #: A busy period longer than this many bit times is taken as unbounded (the bus is overloaded).
 MAX_BUSY_BITS = 10 ** 10
@@ -40,12 +40,13 @@ MAX_BUSY_BITS = 10 ** 10
 @dataclass(frozen=True)
 class AnalysedMessage:
     """A message of the analysis: its priority (lower key = higher priority), period, frame length in bits
-    (the inter-frame space included) and queueing jitter."""
+    (the inter-frame space included; a CAN FD frame's in bit times of the nominal rate, a fraction where its data
+    phase is faster: :func:`fd_frame_bit_times`) and queueing jitter."""
 
     name: str
     key: int
     period_s: float
-    frame_bits: int
+    frame_bits: int | Fraction
     jitter_s: float = 0.0
 
 
@@ -55,7 +56,7 @@ class ResponseTime:
 
     name: str
     period_s: float
-    frame_bits: int
+    frame_bits: int | float  # in nominal bit times (a CAN FD frame's: a fraction)
     transmission_s: float  # C_m
     blocking_s: float  # B_m
     interference_s: float  # of the worst instance: w_m(q) - B_m - q C_m
@@ -69,6 +70,14 @@ class ResponseTime:
                 "blocking_s": self.blocking_s, "interference_s": self.interference_s,
                 "busy_period_s": self.busy_period_s, "instances": self.instances,
                 "worst_instance": self.worst_instance, "wcrt_s": self.wcrt_s}
+
+
+def fd_frame_bit_times(length: int, bitrate: int, data_bitrate: int) -> Fraction:
+    """A CAN FD frame of ``length`` bytes at worst-case stuffing (bit rate switch on, the inter-frame space
+    included) in bit times of the nominal ``bitrate``: its nominal-rate bits plus its data-phase bits scaled by
+    ``bitrate / data_bitrate`` (:func:`bus.timing.fd_worst_case_phase_bits`)."""
+    nominal, fast = fd_worst_case_phase_bits(length)
+    return nominal + Fraction(fast * bitrate, data_bitrate)
 
 
 def _bits(seconds: float, bitrate: int) -> Fraction:
@@ -100,7 +109,7 @@ def response_times(messages: Iterable[AnalysedMessage], bitrate: int,
     wanted = set(names) if names is not None else None
     T = [_bits(m.period_s, bitrate) for m in msgs]
     J = [_bits(m.jitter_s, bitrate) for m in msgs]
-    C = [m.frame_bits for m in msgs]
+    C = [Fraction(m.frame_bits) for m in msgs]
     out = {}
     for i, m in enumerate(msgs):
         if wanted is not None and m.name not in wanted:
@@ -120,7 +129,8 @@ def _one(i: int, m: AnalysedMessage, T: list, J: list, C: list, bitrate: int) ->
             break
         t = nxt
     if nxt > MAX_BUSY_BITS:
-        return ResponseTime(m.name, m.period_s, C[i], C[i] * s, B * s, math.inf, math.inf, 0, 0, math.inf)
+        return ResponseTime(m.name, m.period_s, _number(C[i]), float(C[i]) * s, float(B) * s, math.inf, math.inf,
+                            0, 0, math.inf)
     Q = _ceil((t + J[i]) / T[i])
     best, best_q, best_w = None, 0, Fraction(0)
     for q in range(Q):
@@ -133,8 +143,12 @@ def _one(i: int, m: AnalysedMessage, T: list, J: list, C: list, bitrate: int) ->
         r = J[i] + w - q * T[i] + C[i]
         if best is None or r > best:
             best, best_q, best_w = r, q, w
-    return ResponseTime(m.name, m.period_s, C[i], C[i] * s, B * s, float(best_w - B - best_q * C[i]) * s,
-                        float(t) * s, Q, best_q, float(best) * s)
+    return ResponseTime(m.name, m.period_s, _number(C[i]), float(C[i]) * s, float(B) * s,
+                        float(best_w - B - best_q * C[i]) * s, float(t) * s, Q, best_q, float(best) * s)
+
+
+def _number(x: Fraction) -> int | float:
+    return int(x) if x.denominator == 1 else float(x)
 
 
 def delivery_bound_s(r: ResponseTime, bitrate: int, latency_s: float, jitter_s: float) -> float:

@@ -372,7 +372,7 @@ class Channel:
                  "_burst_left", "_bits_cache", "_c_stuff", "_p_attempt", "_fate", "_draws", "_jitter_only", "_random",
                  "_latency", "_jitter", "_ber", "_ifs_s", "_next_time", "_journal", "frames_sent",
                  "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions", "busy_time_s",
-                 "latencies", "latency_max_s", "_fd", "_data_bit_s", "__dict__")
+                 "latencies", "latency_max_s", "_fd", "_data_bit_s", "_classic_ids", "__dict__")
 
     def __init__(self, config: ChannelConfig | None = None, *, log: Any = None,
                  nodes: tuple[str, ...] = NODES) -> None:
@@ -384,6 +384,8 @@ class Channel:
         self._rng = random.Random(config.seed)
         self._bit_s = 1.0 / config.bitrate
         self._fd = config.fd
+        # base-format IDs sent as classical frames on a CAN FD bus (a restbus's classical messages); the rest FD
+        self._classic_ids: frozenset[int] = frozenset()
         self._data_bit_s = 1.0 / config.data_bitrate
         self._node = {n: _Node(n) for n in self.nodes}
         self._node_list = tuple(self._node.values())
@@ -458,7 +460,10 @@ class Channel:
         self._seq = seq = self._seq + 1
         can_id, data = msg.arbitration_id, msg.data
         n = len(data)
-        if self._fd:
+        # on a CAN FD bus a frame is an FD frame, unless its ID is one of the classical ones or it is an extended
+        # frame that is not marked FD (a restbus's classical messages; FD frames with extended IDs are not modelled)
+        fd = self._fd and can_id not in self._classic_ids and not (msg.is_extended_id and not msg.is_fd)
+        if fd:
             if msg.is_extended_id:
                 raise BusError(f"CAN FD frames with an extended identifier are not modelled, got {can_id:#x}")
             msg.is_fd = msg.bitrate_switch = True
@@ -476,7 +481,7 @@ class Channel:
         # then by its 18 extension bits), then first submitted
         arb = ((can_id >> 18) << 20 | 0xC0000 | can_id & 0x3FFFF) if msg.is_extended_id else can_id << 20
         f = _Frame(msg, sender, t, (arb << 40) | seq, bits)
-        if self._fd:
+        if fd:
             f.arb, f.fast = fd_arb, fast
         # the frame's fate, drawn in a fixed order
         if self._jitter_only:  # the block below for jitter alone: one draw

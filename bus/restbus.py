@@ -49,7 +49,7 @@ import cantools.database
 
 from bus.channel import NODES, Channel, ChannelConfig, Delivery, data_frame
 from bus.errors import ConfigError
-from bus.timing import worst_case_bits
+from bus.timing import FD_LENGTHS, fd_worst_case_time_s, worst_case_bits
 
 PAYLOADS = ("zero", "random", "initial")
 PHASES = ("zero", "random")
@@ -91,11 +91,19 @@ class RestbusMessage:
     period_s: float
     initial: bytes  # the payload with every signal at its GenSigStartValue
     offset_s: float = 0.0
+    fd: bool = False  # sent as a CAN FD frame (bit rate switch on): the DBC's FD messages on a CAN FD bus
 
     @property
     def worst_case_bits(self) -> int:
-        """Frame length at worst-case stuffing, the inter-frame space included."""
+        """Frame length of a classical frame at worst-case stuffing, the inter-frame space included."""
         return worst_case_bits(self.dlc, extended=self.extended)
+
+    def worst_case_time_s(self, bitrate: int, data_bitrate: int | None = None) -> float:
+        """Transmission time at worst-case stuffing, the inter-frame space included (an FD frame at its two bit
+        rates)."""
+        if self.fd:
+            return fd_worst_case_time_s(self.dlc, bitrate, data_bitrate or bitrate)
+        return self.worst_case_bits / bitrate
 
 
 @dataclass(frozen=True)
@@ -113,9 +121,16 @@ class RestbusPlan:
         """The simulated sender nodes, in the order of their first message."""
         return tuple(dict.fromkeys(m.sender for m in self.messages))
 
-    def offered_load(self, bitrate: int) -> float:
-        """Fraction of a ``bitrate`` bus the messages need at worst-case stuffing."""
-        return sum(m.worst_case_bits / m.period_s for m in self.messages) / bitrate
+    def offered_load(self, bitrate: int, data_bitrate: int | None = None) -> float:
+        """Fraction of a ``bitrate`` bus (CAN FD frames' data phase at ``data_bitrate``) the messages need at
+        worst-case stuffing."""
+        return sum(m.worst_case_time_s(bitrate, data_bitrate) / m.period_s for m in self.messages)
+
+    @property
+    def classic_ids(self) -> frozenset[int]:
+        """The base-format frame IDs sent as classical frames (on a CAN FD bus the channel sends the others as FD
+        frames; the extended ones are classical)."""
+        return frozenset(m.frame_id for m in self.messages if not m.fd and not m.extended)
 
 
 def _cycle_time_ms(msg: Any) -> float | None:
@@ -172,7 +187,7 @@ def _excluded(spec: Sequence[Any], name: str, frame_id: int) -> bool:
 
 
 def load_plan(dbc: str | Path, *, nodes: Sequence[str] = (), exclude: Sequence[Any] = (), payload: str = "zero",
-              phase: str = "zero", seed: int = 0, fd_as_classic: bool = False) -> RestbusPlan:
+              phase: str = "zero", seed: int = 0, fd_as_classic: bool = False, fd_bus: bool = False) -> RestbusPlan:
     """The restbus of a DBC: its periodic messages from the chosen senders, with their offsets.
 
     Parameters
@@ -188,13 +203,18 @@ def load_plan(dbc: str | Path, *, nodes: Sequence[str] = (), exclude: Sequence[A
     seed
         The run's seed (random phases and payloads).
     fd_as_classic
-        Send the DBC's FD messages of at most 8 bytes as classical frames instead of refusing them.
+        Send the DBC's FD messages of at most 8 bytes as classical frames (on a classical bus instead of refusing
+        them).
+    fd_bus
+        The rig's bus is CAN FD (bus.fd): the DBC's FD messages are sent as FD frames (bit rate switch on), its
+        classical ones as classical frames.
 
     Raises
     ------
     ConfigError
         Naming the DBC, the message or node and the value: a DBC that cannot be read or parsed, an unknown
-        node, an FD message, a message longer than a classical frame, an unknown ``payload`` or ``phase``.
+        node, an FD message on a classical bus, a message longer than its frame format carries (an FD message
+        with an extended ID on an FD bus: not modelled), an unknown ``payload`` or ``phase``.
     """
     if payload not in PAYLOADS:
         raise ConfigError(f"restbus payload must be {', '.join(PAYLOADS)}, got {payload!r}")
@@ -220,17 +240,23 @@ def load_plan(dbc: str | Path, *, nodes: Sequence[str] = (), exclude: Sequence[A
                 continue
         else:
             sender = senders[0] if senders else NO_SENDER
-        if is_fd and not (fd_as_classic and length <= MAX_CLASSIC_BYTES):
-            why = "bus.fd is not available" if length <= MAX_CLASSIC_BYTES else \
-                f"{length} bytes are more than a classical frame carries"
+        fd = is_fd and not (fd_as_classic and length <= MAX_CLASSIC_BYTES)
+        if fd and not fd_bus:
+            why = "set bus.fd = true" if length <= MAX_CLASSIC_BYTES else \
+                f"{length} bytes are more than a classical frame carries: set bus.fd = true"
             raise ConfigError(
                 f"restbus DBC '{path}': message {name!r} ({frame_id:#x}) is a CAN FD frame of {length} bytes and "
                 f"this rig's bus is classical CAN ({why}); exclude it (restbus.exclude) or, for FD frames of at "
                 f"most 8 bytes, set restbus.fd_as_classic = true")
-        if length > MAX_CLASSIC_BYTES:
+        if fd and (extended or length not in FD_LENGTHS):
+            why = "an extended ID (CAN FD frames with extended IDs are not modelled)" if extended else \
+                f"{length} bytes, not a CAN FD length ({', '.join(map(str, FD_LENGTHS))})"
+            raise ConfigError(f"restbus DBC '{path}': message {name!r} ({frame_id:#x}) is a CAN FD frame with "
+                              f"{why}; exclude it (restbus.exclude)")
+        if not fd and length > MAX_CLASSIC_BYTES:
             raise ConfigError(f"restbus DBC '{path}': message {name!r} ({frame_id:#x}) has {length} bytes, more "
                               f"than the {MAX_CLASSIC_BYTES} of a classical CAN frame; exclude it (restbus.exclude)")
-        messages.append(RestbusMessage(name, frame_id, extended, sender, length, period, initial))
+        messages.append(RestbusMessage(name, frame_id, extended, sender, length, period, initial, fd=fd))
     for item in exclude:
         if not any(_excluded([item], name, fid) for name, fid, *_ in rows):
             raise ConfigError(f"restbus DBC '{path}': restbus.exclude names {item!r}, which is no periodic "
@@ -244,7 +270,7 @@ def load_plan(dbc: str | Path, *, nodes: Sequence[str] = (), exclude: Sequence[A
 
 
 def _with_offset(m: RestbusMessage, offset: float) -> RestbusMessage:
-    return RestbusMessage(m.name, m.frame_id, m.extended, m.sender, m.dlc, m.period_s, m.initial, offset)
+    return RestbusMessage(m.name, m.frame_id, m.extended, m.sender, m.dlc, m.period_s, m.initial, offset, m.fd)
 
 
 def arbitration_key(frame_id: int, extended: bool) -> int:
@@ -279,7 +305,7 @@ def _frame(m: RestbusMessage, source: Any, t: float) -> can.Message:
     data = source if isinstance(source, bytes) else source.randbytes(m.dlc)
     if m.extended:
         return can.Message(timestamp=t, arbitration_id=m.frame_id, is_extended_id=True, data=data, check=False)
-    return data_frame(m.frame_id, data, t)
+    return data_frame(m.frame_id, data, t, fd=m.fd)
 
 
 class RestbusChannel(Channel):
@@ -305,6 +331,7 @@ class RestbusChannel(Channel):
         if clash:
             raise ConfigError(f"restbus DBC '{plan.dbc}': node {sorted(clash)[0]!r} has the name of a rig node")
         super().__init__(config, log=log, nodes=tuple(rig_nodes) + plan.nodes)
+        self._classic_ids = plan.classic_ids  # on a CAN FD bus, what the DBC says is classical stays so
         self.plan = plan
         self._rig_nodes = frozenset(rig_nodes)
         self._restbus_nodes = frozenset(plan.nodes)

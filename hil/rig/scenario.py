@@ -291,8 +291,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "phase": Key("random", str, _one_of("zero", "random"), "",
                      "first release: all at t = 0 (zero) or uniform within the period (random, seeded by run.seed)"),
         "fd_as_classic": Key(False, bool, None, "",
-                             "send the DBC's CAN FD messages of at most 8 bytes as classical frames (refused "
-                             "otherwise)"),
+                             "send the DBC's CAN FD messages of at most 8 bytes as classical frames (otherwise: "
+                             "FD frames on a CAN FD bus, refused on a classical one)"),
     },
     "record": {
         "rerun": Key(True, bool, None, "", "write recording.rrd"),
@@ -502,10 +502,6 @@ def _check_consistency(v: dict[str, dict[str, Any]]) -> None:
         raise ConfigError(
             f"scenario key 'actuator.watchdog_s' ({act['watchdog_s']!r}) must exceed controller.period_s "
             f"({tc!r}) + bus.jitter_s ({jitter!r}): the driver would zero the force between commands")
-    if bus["fd"] and v["restbus"]["dbc"]:
-        raise ConfigError(
-            f"scenario key 'bus.fd' (true) with restbus.dbc ({v['restbus']['dbc']!r}): a restbus on a CAN FD bus "
-            f"is not modelled (the channel sends every frame as a base-format FD frame); leave one of them out")
     if bus["fd"] and bus["data_bitrate"] < bus["bitrate"]:
         raise ConfigError(
             f"scenario key 'bus.data_bitrate' ({bus['data_bitrate']!r}) must be at least bus.bitrate "

@@ -7,7 +7,7 @@ from typing import Any, Callable
 
 from bus.channel import ChannelConfig
 from bus.codec import CodecConfig, FrameLayout, secoc_data_ids
-from bus.analysis import AnalysedMessage, response_times
+from bus.analysis import AnalysedMessage, fd_frame_bit_times, response_times
 from bus.restbus import arbitration_key, check_collisions, load_plan, resolve_dbc
 from bus.secoc import SecOCConfig, load_key, secured_length
 from bus.timing import fd_offered_load, offered_load, worst_case_bits
@@ -114,7 +114,7 @@ def restbus_plan(sc: Scenario) -> Any:
         return None
     plan = load_plan(resolve_dbc(sc["restbus.dbc"]), nodes=sc["restbus.nodes"], exclude=sc["restbus.exclude"],
                      payload=sc["restbus.payload"], phase=sc["restbus.phase"], seed=sc["run.seed"],
-                     fd_as_classic=sc["restbus.fd_as_classic"])
+                     fd_as_classic=sc["restbus.fd_as_classic"], fd_bus=sc["bus.fd"])
     check_collisions(plan, {name: can_id for name, can_id, _, _ in rig_messages(sc)})
     return plan
 
@@ -124,10 +124,13 @@ def bus_analysis(sc: Scenario, plan: Any = None) -> dict[str, Any]:
     scenario's bus, beside the restbus ``plan``'s messages (default: the scenario's), every frame at its
     worst-case stuffing: ``{name: ResponseTime}`` in the rig's order."""
     plan = restbus_plan(sc) if plan is None else plan
-    msgs = [AnalysedMessage(name, arbitration_key(can_id, False), period, worst_case_bits(dlc))
+    rate, data_rate = sc["bus.bitrate"], sc["bus.data_bitrate"]
+    rig_bits = (lambda dlc: fd_frame_bit_times(dlc, rate, data_rate)) if sc["bus.fd"] else worst_case_bits
+    msgs = [AnalysedMessage(name, arbitration_key(can_id, False), period, rig_bits(dlc))
             for name, can_id, dlc, period in rig_messages(sc)]
     if plan is not None:
-        msgs += [AnalysedMessage(m.name, arbitration_key(m.frame_id, m.extended), m.period_s, m.worst_case_bits)
+        msgs += [AnalysedMessage(m.name, arbitration_key(m.frame_id, m.extended), m.period_s,
+                                 fd_frame_bit_times(m.dlc, rate, data_rate) if m.fd else m.worst_case_bits)
                  for m in plan.messages]
     rig = [name for name, *_ in rig_messages(sc)]
     result = response_times(msgs, sc["bus.bitrate"], names=rig)
@@ -150,7 +153,7 @@ def channel_config(sc: Scenario, plan: Any = None) -> Any:
     else:
         worst, least = offered_load(frames, sc["bus.bitrate"])
     if plan is not None and plan.messages:
-        rest = plan.offered_load(sc["bus.bitrate"])
+        rest = plan.offered_load(sc["bus.bitrate"], sc["bus.data_bitrate"] if fd else None)
         if worst + rest > 1.0 and not sc["bus.allow_overload"]:
             raise ConfigError(
                 f"restbus DBC '{plan.dbc}': its {len(plan.messages)} periodic messages need {rest:.1%} of the "
