@@ -1,4 +1,4 @@
-/* The bus model's two per-frame integer computations in C, as a CPython extension (bus/fast.py builds and loads
+/* The bus model's per-frame integer computations in C, as a CPython extension (bus/fast.py builds and loads
  * it; bus/timing.py and bus/codec.py keep the Python versions, which the tests compare it with bit for bit):
  *
  *   stuff_bits(can_id, data) -> int  stuff bits of a classical base-format data frame, SOF through the CRC
@@ -6,6 +6,11 @@
  *                                    the other value, which counts towards the next run)
  *   crc8(crc, data, start) -> int    the CRC-8 of E2E Profile 1 (SAE J1850 polynomial 0x1D, no reflection, no
  *                                    final XOR here) continued from register crc over data[start:]
+ *   fd_stuff_bits(can_id, data, brs, esi) -> (before_brs, dynamic)
+ *                                    a CAN FD base-format frame's dynamic stuff bits (ISO 11898-1:2015, SOF
+ *                                    through the last data bit): those sent before BRS, and all of them less
+ *                                    one when the last data bit ends a run of five (the fixed stuff bit that
+ *                                    opens the stuff count takes its place), as bus.timing._fd_stuff_bits
  *
  * Integers only: no floating point, so the results are the same on every platform.
  */
@@ -85,6 +90,74 @@ static PyObject *stuff_bits(PyObject *self, PyObject *const *args, Py_ssize_t na
     return PyLong_FromLong(s.stuffs);
 }
 
+#define FD_ARBITRATION_BITS 17 /* SOF, 11 ID bits, RRS, IDE, FDF, res, BRS: the bits at the nominal rate */
+
+static PyObject *fd_stuff_bits(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "fd_stuff_bits(can_id, data, brs, esi) takes 4 arguments");
+        return NULL;
+    }
+    long can_id = PyLong_AsLong(args[0]);
+    if (can_id == -1 && PyErr_Occurred())
+        return NULL;
+    int brs = PyObject_IsTrue(args[2]), esi = PyObject_IsTrue(args[3]);
+    if (brs < 0 || esi < 0)
+        return NULL;
+    Py_buffer buf;
+    if (PyObject_GetBuffer(args[1], &buf, PyBUF_SIMPLE) < 0)
+        return NULL;
+    static const signed char dlc_of[65] = {
+        0, 1, 2, 3, 4, 5, 6, 7, 8, -1, -1, -1, 9, -1, -1, -1, 10, -1, -1, -1, 11, -1, -1, -1, 12,
+        -1, -1, -1, -1, -1, -1, -1, 13, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 14,
+        -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 15};
+    if (can_id < 0 || can_id > 0x7FF || buf.len > 64 || dlc_of[buf.len] < 0) {
+        PyBuffer_Release(&buf);
+        PyErr_Format(PyExc_ValueError, "fd_stuff_bits: an 11-bit identifier and a CAN FD length, got %ld and %zd",
+                     can_id, buf.len);
+        return NULL;
+    }
+    const unsigned char *data = (const unsigned char *)buf.buf;
+    int dlc = dlc_of[buf.len];
+    int header[22], n = 0;
+    header[n++] = 0; /* SOF */
+    for (int i = 10; i >= 0; --i)
+        header[n++] = (int)((can_id >> i) & 1);
+    header[n++] = 0; /* RRS */
+    header[n++] = 0; /* IDE */
+    header[n++] = 1; /* FDF */
+    header[n++] = 0; /* res */
+    header[n++] = brs;
+    header[n++] = esi;
+    for (int i = 3; i >= 0; --i)
+        header[n++] = (dlc >> i) & 1;
+    int value = -1, count = 0, last = 0;
+    long stuffs = 0, before_brs = 0, index = 0;
+    for (Py_ssize_t k = -1; k < buf.len; ++k) {
+        int bits = k < 0 ? n : 8;
+        for (int i = 0; i < bits; ++i, ++index) {
+            int bit = k < 0 ? header[i] : (data[k] >> (7 - i)) & 1;
+            if (bit == value) {
+                count += 1;
+            } else {
+                value = bit;
+                count = 1;
+            }
+            last = 0;
+            if (count == 5) { /* a stuff bit of the other value follows: it starts the next run */
+                stuffs += 1;
+                value = 1 - value;
+                count = 1;
+                last = 1;
+                if (index < FD_ARBITRATION_BITS - 1)
+                    before_brs += 1;
+            }
+        }
+    }
+    PyBuffer_Release(&buf);
+    return Py_BuildValue("(ll)", before_brs, stuffs - last);
+}
+
 static PyObject *crc8(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     if (nargs != 3) {
@@ -119,6 +192,8 @@ static PyMethodDef methods[] = {
      "stuff_bits(can_id, data): stuff bits of a base-format data frame, SOF through the CRC sequence"},
     {"crc8", (PyCFunction)(void (*)(void))crc8, METH_FASTCALL,
      "crc8(crc, data, start): the CRC-8 (0x1D) register continued over data[start:]"},
+    {"fd_stuff_bits", (PyCFunction)(void (*)(void))fd_stuff_bits, METH_FASTCALL,
+     "fd_stuff_bits(can_id, data, brs, esi): (stuff bits before BRS, dynamic stuff bits) of a CAN FD frame"},
     {NULL, NULL, 0, NULL},
 };
 
