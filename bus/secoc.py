@@ -56,6 +56,7 @@ DEFAULT_WINDOW = 64
 #: (16 s at 1 kHz) ahead of the last FV it accepted (0 at start), for 63 extra MACs per refused frame meanwhile.
 SYNC_SPAN = 64
 FV_MAX = 0xFFFFFFFF
+_equal = hmac.compare_digest  # constant time: reads every byte
 STATUS_NAMES = ("ok", "mac_failed", "freshness_failed")
 OK, MAC_FAILED, FRESHNESS_FAILED = range(3)
 #: A receive status beside bus.codec's: SecOC refused the frame, it never reached the E2E check.
@@ -132,16 +133,16 @@ def secured_length(authentic_length: int) -> int:
 class _Mac:
     """AES-128-CMAC over DataID | PDU | FV with the key schedule done once (a copy per MAC)."""
 
-    __slots__ = ("_base", "_prefix")
+    __slots__ = ("_copy", "_prefix")
 
     def __init__(self, key: SecOCKey, data_id: int) -> None:
         if isinstance(data_id, bool) or not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
             raise ConfigError(f"{DATA_ID_ATTRIBUTE} must be a 16-bit integer, got {data_id!r}")
-        self._base = cmac.CMAC(algorithms.AES(key.secret()))
+        self._copy = cmac.CMAC(algorithms.AES(key.secret())).copy
         self._prefix = data_id.to_bytes(2, "big")
 
     def truncated(self, authentic: bytes, fv: int) -> bytes:
-        c = self._base.copy()
+        c = self._copy()
         c.update(self._prefix + authentic + fv.to_bytes(4, "big"))
         return c.finalize()[:MAC_TRUNC_BYTES]
 
@@ -211,8 +212,10 @@ class SecOCRx:
         authentic = bytes(pdu[:n])
         mac = bytes(pdu[n + 1:n + OVERHEAD_BYTES])
         if fv - last <= self.window and fv <= FV_MAX:
-            if hmac.compare_digest(self._mac.truncated(authentic, fv), mac):
-                return self._accept(fv, authentic)
+            if _equal(self._mac.truncated(authentic, fv), mac):  # accepted (_accept, inline: every frame)
+                self._fv, self._joined, self._misses, self._pending = fv, True, 0, 0
+                self.counts[OK] += 1
+                return authentic
             status = MAC_FAILED
         else:
             status = FRESHNESS_FAILED
