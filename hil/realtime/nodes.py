@@ -30,6 +30,7 @@ import numpy as np
 from bus.canbus import NO_BITRATE_INTERFACES, default_channel, open_bus, recv_until, rx_time
 from bus.channel import data_frame
 from bus.codec import FrameLayout, usable
+from bus.restbus import RestbusSender, plan_metrics
 from bus.secoc import FreshnessStore
 from controller.firmware import STATE_RUN
 from controller.metrics import STABLE_WINDOW_S
@@ -41,7 +42,8 @@ from hil.realtime.writer import LogWriterProcess
 from hil.rig import signals
 from hil.rig.disturbance import HeldSignal, white_noise_samples
 from hil.rig.scenario import Scenario
-from hil.rig.wiring import codec_config, make_firmware, make_ioboard, plant_params_and_start
+from hil.rig.wiring import (channel_config, codec_config, make_firmware, make_ioboard, plant_params_and_start,
+                            restbus_plan, rig_messages)
 from plant_fmu.build import build_fmu
 from plant_fmu.wrapper import FmuPlant
 
@@ -174,13 +176,18 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         No valid ForceCommand within ``run.wait_s`` (``plant.start = "on_command"``).
     """
     io = make_ioboard(sc)
+    plan = _rig_ids_only(sc, bus)  # the restbus, refused by name before anything runs
     store = _resume_freshness(sc, "plant", io)
     params, start = plant_params_and_start(sc)
     with FmuPlant(fmu_path or build_fmu(), params=params, start=start) as plant:
         node = _Node("plant", sc, bus, out_dir, stop, {io.encoder_id})
         wall0 = time.perf_counter()
-        started, report, loop = -1.0, {}, None
+        started, report, loop, sender = -1.0, {}, None, None
         try:
+            if plan is not None:  # the vehicle's other ECUs: a process of their own, off the loop's CPU, from now
+                sender = RestbusSender(plan, bus_args(sc), t_end=sc["run.wait_s"] + sc["run.duration_s"] + 1.0,
+                                       spin_s=sc["run.spin_s"], cpus=rt.writer_cpus(node.cpu) or ())
+                sender.start(time.time())
             with rt.realtime_section(node.cpu, sc["run.rt_priority"], sc["run.idle_latency_us"]) as report:
                 node.start_clock()
                 started = _plant_hold(node, io, plant) if sc["plant.start"] == "on_command" else node.epoch0
@@ -190,6 +197,8 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         except KeyboardInterrupt:
             interrupted = True
         finally:
+            if sender is not None:
+                sender.stop()
             overflows = node.close_log()
             _keep_freshness(store, "plant", io)
         wall = time.perf_counter() - wall0
@@ -210,10 +219,25 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
     })
     if io.secoc_status() is not None:
         m["secoc"] = {"plant": io.secoc_status()}
+    if sender is not None:
+        m["restbus"] = {**plan_metrics(plan, sender.restbus_sent), "late_max_s": sender.late_max_s}
     m.update(_timing(node, wall, report))
     inputs = {"t": np.asarray(loop.in_t if loop else []), "u": np.asarray(loop.in_u if loop else [])}
     files = node.finish(m, arrays, io.secoc_burst_list())
     return NodeResult("plant", m, arrays, inputs, node.out_dir, files, interrupted)
+
+
+def _rig_ids_only(sc: Scenario, bus: can.BusABC) -> Any:
+    """With a restbus (restbus.dbc) the node's bus passes the rig's frames only (an acceptance filter, as a
+    node's CAN controller has): the vehicle's traffic does not wake the loop. Returns the restbus plan (None
+    without), checked as ``run`` checks it (IDs, load) before anything runs."""
+    plan = restbus_plan(sc)
+    if plan is None:
+        return None
+    channel_config(sc, plan)  # an overloaded bus is refused here
+    bus.set_filters([{"can_id": can_id, "can_mask": 0x7FF, "extended": False}
+                     for _, can_id, _, _ in rig_messages(sc)])
+    return plan
 
 
 def _resume_freshness(sc: Scenario, side: str, end: Any) -> FreshnessStore | None:
@@ -434,6 +458,7 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
                           f"latter; docs/pil.md)")
     layout = FrameLayout.load(codec_config(sc))
     enc_id = layout.encoder_id
+    _rig_ids_only(sc, bus)  # the plant node sends the restbus; here only its check and the filter
     node = _Node("controller", sc, bus, out_dir, stop, {layout.force_id, layout.status_id})
     fw = make_firmware(sc, lambda: time.perf_counter() - node.perf0)
     store = _resume_freshness(sc, "controller", fw)
