@@ -337,7 +337,7 @@ class _RealtimeStats:
         self.frames_delivered = 0
         self.frames_dropped = 0
         self.busy_time_s = 0.0
-        self.latencies: list[float] = []
+        self.latency_max_s = 0.0  # (each frame's latency goes to the run's buffers: nothing per frame kept here)
 
     def on_frame(self, latency: float, can_id: int, data: bytes) -> None:
         self.frames_delivered += 1
@@ -345,4 +345,5 @@ class _RealtimeStats:
             self.busy_time_s += frame_bits(can_id, data) * self._bit_s
         else:
             self.busy_time_s += fd_frame_time_s(can_id, data, self._bitrate, self._data_bitrate)
-        self.latencies.append(latency)
+        if latency > self.latency_max_s:
+            self.latency_max_s = latency

@@ -373,7 +373,7 @@ class Channel:
                  "_burst_left", "_bits_cache", "_c_stuff", "_p_attempt", "_fate", "_draws", "_jitter_only", "_random",
                  "_latency", "_jitter", "_ber", "_ifs_s", "_next_time", "_journal", "frames_sent",
                  "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions", "busy_time_s",
-                 "latencies", "latency_max_s", "_fd", "_data_bit_s", "_classic_ids", "_c_fd_stuff", "__dict__")
+                 "_latency_sum_s", "latency_max_s", "_fd", "_data_bit_s", "_classic_ids", "_c_fd_stuff", "__dict__")
 
     def __init__(self, config: ChannelConfig | None = None, *, log: Any = None,
                  nodes: tuple[str, ...] = NODES) -> None:
@@ -424,7 +424,7 @@ class Channel:
         self.frames_corrupted = 0
         self.retransmissions = 0
         self.busy_time_s = 0.0
-        self.latencies: list[float] = []
+        self._latency_sum_s = 0.0  # of the delivered frames (no list per frame: memory stays flat in long runs)
         self.latency_max_s = 0.0
 
     def attach_log(self, log: Any, *, batch: int = LOG_BATCH) -> None:
@@ -912,7 +912,7 @@ class Channel:
                 out.append(d)
                 if first:  # count each frame once, however many receivers it has
                     self.frames_delivered += 1
-                    self.latencies.append(d.latency)
+                    self._latency_sum_s += d.latency
                     if d.latency > self.latency_max_s:
                         self.latency_max_s = d.latency
         if self.log is not None:
@@ -961,7 +961,8 @@ class Channel:
     @property
     def latency_mean_s(self) -> float:
         """Mean delivery latency (submit to delivery), s; NaN before the first delivery."""
-        return math.fsum(self.latencies) / len(self.latencies) if self.latencies else math.nan
+        n = self.frames_delivered
+        return self._latency_sum_s / n if n else math.nan
 
     def node_states(self, t_end: float) -> dict[str, dict[str, Any]]:
         """Fault confinement of every node up to ``t_end`` (s), for metrics.json: final state and counters,

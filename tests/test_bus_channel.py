@@ -158,7 +158,7 @@ def test_wire_bit_errors_per_bit_cost_retransmissions_and_time(ber: float) -> No
     mean_k = extra_bits / ch.retransmissions - ERROR_FRAME_BITS
     assert abs(mean_k - _first_error_bit_mean(ber, wire)) <= 4 * (wire / math.sqrt(12)) / math.sqrt(
         ch.retransmissions)
-    assert max(ch.latencies) > max(clean.latencies)
+    assert ch.latency_max_s > clean.latency_max_s
 
 
 def test_payload_faults_are_caught_by_crc8() -> None:
