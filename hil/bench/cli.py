@@ -21,7 +21,8 @@ BENCHMARKS = {
     "pil": "a 10 s lockstep processor-in-the-loop run (QEMU) against its host twin: wall time, round trip, instructions",
     "soak": "a 10-minute real-time run with full recording: resident memory of the run and its writer, minute by "
             "minute",
-    "startup": "whole processes, alternating: a default 10 s run against simulate_fmu, and run --help (medians)",
+    "startup": "whole processes, alternating: a default 10 s run against simulate_fmu, run --help and bench "
+               "--help (medians)",
     "sweep": "a sweep run against simulate_fmu, runs/s on 1 and 2 Dask workers, the sweep machinery's overhead",
 }
 

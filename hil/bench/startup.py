@@ -1,14 +1,15 @@
 """`cartpole-hil bench startup`: start-up as a user meets it, whole processes timed from outside, alternating.
 
-Three commands, each a fresh interpreter, run in turn ``--rounds`` times (so that a slower moment of a shared
+Four commands, each a fresh interpreter, run in turn ``--rounds`` times (so that a slower moment of a shared
 machine falls on all of them alike), medians reported, and the ratios taken in the same run:
 
 - ``run``: ``cartpole-hil run --quiet`` of the default scenario (10 s simulated, every output file written);
 - ``simulate_fmu``: a process that imports FMPy and runs ``fmpy.simulate_fmu`` on the same FMU for 10 s at
   1 ms (Co-Simulation), the floor a Python co-simulation of this plant starts from;
-- ``run --help``: the parser of the main command alone.
+- ``run --help``: the parser of the main command alone;
+- ``bench --help``: the benchmarks' list, which imports none of them.
 
-Targets: ``run`` within 3x of ``simulate_fmu``; ``run --help`` under 0.4 s. How the start-up is kept short is in
+Targets: ``run`` within 3x of ``simulate_fmu``; ``run --help`` and ``bench --help`` under 0.4 s. How the start-up is kept short is in
 docs/ARCHITECTURE.md, "Start-up".
 """
 from __future__ import annotations
@@ -43,13 +44,14 @@ def _timed(cmd: list[str]) -> float:
 
 
 def commands(fmu: Path, out: Path) -> dict[str, list[str]]:
-    """The three commands (the same interpreter as this one)."""
+    """The four commands (the same interpreter as this one)."""
     py = sys.executable
     sim = ("import fmpy, sys; fmpy.simulate_fmu(sys.argv[1], fmi_type='CoSimulation', stop_time=10.0, "
            "output_interval=1e-3)")
     return {"run": [py, "-m", "hil.cli", "run", "--quiet", "--overwrite", "--out", str(out)],
             "simulate_fmu": [py, "-c", sim, str(fmu)],
-            "run --help": [py, "-m", "hil.cli", "run", "--help"]}
+            "run --help": [py, "-m", "hil.cli", "run", "--help"],
+            "bench --help": [py, "-m", "hil.cli", "bench", "--help"]}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -70,5 +72,6 @@ def run(args: argparse.Namespace) -> int:
               f"{len(v)} rounds)")
     ratio = med["run"] / med["simulate_fmu"]
     print(f"run / simulate_fmu: {ratio:.2f} x (target <= {RUN_RATIO_TARGET:g})   "
-          f"run --help: {med['run --help'] * 1e3:.0f} ms (target < {HELP_TARGET_S * 1e3:.0f})")
+          f"run --help: {med['run --help'] * 1e3:.0f} ms, bench --help: {med['bench --help'] * 1e3:.0f} ms "
+          f"(target < {HELP_TARGET_S * 1e3:.0f} each)")
     return 0
