@@ -234,7 +234,8 @@ def test_realtime_restbus_over_udp_multicast_read_back_by_another_process(tmp_pa
     out = tmp_path / "rt"
     r = _cli("run", "restbus_ford", "--set", "run.mode=realtime", "--set", "bus.interface=udp_multicast",
              "--set", "bus.port=43791", "--set", "run.duration_s=2", "--set", "restbus.nodes=['ABS_ESC', 'PSCM']",
-             "--set", "expect.stabilized=false", "--quiet", "--out", str(out))
+             "--set", "expect.stabilized=false", "--set", "expect.settling_time_phi_max_s=-1",  # 2 s: not settled
+             "--quiet", "--out", str(out))
     assert r.returncode == 0, r.stderr
     code = ("import can, collections, json, sys; c = collections.Counter(m.arbitration_id for m in "
             "can.BLFReader(sys.argv[1]) if not m.is_error_frame); print(json.dumps(c))")
