@@ -11,12 +11,18 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bus.canbus import UDP_MULTICAST_GROUP
+from hil.outputs.recorder import read_trace
 from test_two_processes import _free_port, _multicast_works
 
 KEY_HEX = "5e6f708192a3b4c5d6e7f8091a2b3c4d"
+# the attacker answers each genuine ForceCommand from 3 s to 7 s after the first (tests/attacker.py): 4,000 frames
+# on an idle host, 1,100-2,900 seen here under load; fewer than this and the attack did not really take place
+ATTACK_FROM_S, ATTACK_TO_S = 3.0, 7.0
+MIN_FORGED = 500
 HERE = Path(__file__).resolve().parent
 
 
@@ -56,7 +62,7 @@ def _attacked(tmp_path: Path, kind: str, secoc: bool, replay_log: str = "", key:
 def test_without_secoc_the_attacker_process_takes_the_cart(tmp_path):
     r = _attacked(tmp_path, "forged", secoc=False)
     plant = r["metrics"]["plant"]
-    assert r["forged"] > 2000
+    assert r["forged"] > MIN_FORGED
     assert r["rc"]["plant"] == 1 and plant["stabilized"] is False  # the pendulum fell
     # the controller only saw the pendulum fall: every frame it sent was taken for what it was
     assert r["metrics"]["controller"]["stabilized"] is False and "secoc" not in r["metrics"]["controller"]
@@ -74,7 +80,14 @@ def test_with_secoc_the_attacker_process_is_refused(tmp_path, kind):
     r = _attacked(tmp_path, kind, secoc=True, replay_log=replay_log, key=key)
     assert r["rc"] == {"plant": 0, "controller": 0}, r["out"]
     plant = r["metrics"]["plant"]
-    assert plant["stabilized"] is True and r["forged"] > 2000
+    assert plant["stabilized"] is True and r["forged"] > MIN_FORGED
     secoc = plant["secoc"]["plant"]
-    assert secoc["mac_failed"] + secoc["freshness_failed"] >= r["forged"] - 5  # (a few after the plant stopped)
+    # every forged frame the plant received was refused; on a loaded host the plant's socket drops some of the
+    # attacker's datagrams (and genuine ones) while its loop is held up, so the count is a share, not all
+    refused = secoc["mac_failed"] + secoc["freshness_failed"]
+    assert MIN_FORGED / 2 < refused <= r["forged"] + 5
     assert secoc["ok"] > 8000
+    # and the attacker's +100 N was never applied: the force stayed the controller's while the attack lasted
+    trace = read_trace(tmp_path / "plant" / "trace.csv")
+    during = (trace["t"] > ATTACK_FROM_S + 0.2) & (trace["t"] < ATTACK_TO_S - 0.2)
+    assert during.any() and np.max(np.abs(trace["u_applied"][during])) < 50.0
