@@ -84,10 +84,6 @@ def _bits(seconds: float, bitrate: int) -> Fraction:
     return Fraction(seconds).limit_denominator(10 ** 9) * bitrate
 
 
-def _ceil(x: Fraction) -> int:
-    return -((-x.numerator) // x.denominator)
-
-
 def response_times(messages: Iterable[AnalysedMessage], bitrate: int,
                    names: Iterable[str] | None = None) -> dict[str, ResponseTime]:
     """Worst-case response time of every message (or of the ``names`` given) on a ``bitrate`` bus.
@@ -110,41 +106,57 @@ def response_times(messages: Iterable[AnalysedMessage], bitrate: int,
     T = [_bits(m.period_s, bitrate) for m in msgs]
     J = [_bits(m.jitter_s, bitrate) for m in msgs]
     C = [Fraction(m.frame_bits) for m in msgs]
+    # exact, in integers: every quantity in units of 1/D bit, D the common denominator (1 for classical frames
+    # at whole-bit periods; an FD frame's data phase brings a small one), which Fraction arithmetic would redo
+    # at every step
+    D = math.lcm(*(x.denominator for x in (*T, *J, *C)))
+    Ti, Ji, Ci = ([int(x * D) for x in xs] for xs in (T, J, C))
     out = {}
     for i, m in enumerate(msgs):
         if wanted is not None and m.name not in wanted:
             continue
-        out[m.name] = _one(i, m, T, J, C, bitrate)
+        out[m.name] = _one(i, m, Ti, Ji, Ci, D, bitrate)
     return out
 
 
-def _one(i: int, m: AnalysedMessage, T: list, J: list, C: list, bitrate: int) -> ResponseTime:
+def _cdiv(a: int, b: int) -> int:
+    return -((-a) // b)
+
+
+def _one(i: int, m: AnalysedMessage, T: list[int], J: list[int], C: list[int], D: int,
+         bitrate: int) -> ResponseTime:
+    """Davis et al. (2007), eqs. 5-9, for message ``i`` of the priority-ordered lists (in 1/D bit units)."""
     s = 1.0 / bitrate
+
+    def sec(x: int) -> float:  # the same float as the exact rational's
+        return float(Fraction(x, D)) * s
+
     B = max(C[i + 1:], default=0)
     hp = range(i)
-    t = Fraction(C[i])
+    t = C[i]
+    limit = MAX_BUSY_BITS * D
     while True:  # the level-m busy period
-        nxt = B + sum(_ceil((t + J[k]) / T[k]) * C[k] for k in range(i + 1))
-        if nxt == t or nxt > MAX_BUSY_BITS:
+        nxt = B + sum(_cdiv(t + J[k], T[k]) * C[k] for k in range(i + 1))
+        if nxt == t or nxt > limit:
             break
         t = nxt
-    if nxt > MAX_BUSY_BITS:
-        return ResponseTime(m.name, m.period_s, _number(C[i]), float(C[i]) * s, float(B) * s, math.inf, math.inf,
+    if nxt > limit:
+        return ResponseTime(m.name, m.period_s, _number(Fraction(C[i], D)), sec(C[i]), sec(B), math.inf, math.inf,
                             0, 0, math.inf)
-    Q = _ceil((t + J[i]) / T[i])
-    best, best_q, best_w = None, 0, Fraction(0)
+    Q = _cdiv(t + J[i], T[i])
+    best, best_q, best_w = None, 0, 0
     for q in range(Q):
-        w = Fraction(B + q * C[i])
+        w = B + q * C[i]
         while True:
-            nxt = B + q * C[i] + sum(_ceil((w + J[k] + 1) / T[k]) * C[k] for k in hp)
+            nxt = B + q * C[i] + sum(_cdiv(w + J[k] + D, T[k]) * C[k] for k in hp)  # + one bit time (tau_bit)
             if nxt == w:
                 break
             w = nxt
         r = J[i] + w - q * T[i] + C[i]
         if best is None or r > best:
             best, best_q, best_w = r, q, w
-    return ResponseTime(m.name, m.period_s, _number(C[i]), float(C[i]) * s, float(B) * s,
-                        float(best_w - B - best_q * C[i]) * s, float(t) * s, Q, best_q, float(best) * s)
+    return ResponseTime(m.name, m.period_s, _number(Fraction(C[i], D)), sec(C[i]), sec(B),
+                        sec(best_w - B - best_q * C[i]), sec(t), Q, best_q, sec(best))
 
 
 def _number(x: Fraction) -> int | float:
