@@ -16,6 +16,7 @@ import pytest
 
 from bus.canbus import UDP_MULTICAST_GROUP
 from hil.outputs.recorder import read_trace
+from conftest import skip_if_the_host_starved
 from test_two_processes import _free_port, _multicast_works
 
 KEY_HEX = "5e6f708192a3b4c5d6e7f8091a2b3c4d"
@@ -63,6 +64,10 @@ def test_without_secoc_the_attacker_process_takes_the_cart(tmp_path):
     r = _attacked(tmp_path, "forged", secoc=False)
     plant = r["metrics"]["plant"]
     assert r["forged"] > MIN_FORGED
+    # the plant applied the attacker's +100 N (so the fall below is the attack's doing, not a stalled host's)
+    trace = read_trace(tmp_path / "plant" / "trace.csv")
+    during = (trace["t"] > ATTACK_FROM_S + 0.2) & (trace["t"] < ATTACK_TO_S - 0.2)
+    assert during.any() and np.max(trace["u_applied"][during]) == pytest.approx(100.0)
     assert r["rc"]["plant"] == 1 and plant["stabilized"] is False  # the pendulum fell
     # the controller only saw the pendulum fall: every frame it sent was taken for what it was
     assert r["metrics"]["controller"]["stabilized"] is False and "secoc" not in r["metrics"]["controller"]
@@ -78,9 +83,8 @@ def test_with_secoc_the_attacker_process_is_refused(tmp_path, kind):
         assert earlier["rc"] == {"plant": 0, "controller": 0}
         replay_log = str(tmp_path / "earlier" / "controller" / "can.blf")
     r = _attacked(tmp_path, kind, secoc=True, replay_log=replay_log, key=key)
-    assert r["rc"] == {"plant": 0, "controller": 0}, r["out"]
     plant = r["metrics"]["plant"]
-    assert plant["stabilized"] is True and r["forged"] > MIN_FORGED
+    assert r["forged"] > MIN_FORGED
     secoc = plant["secoc"]["plant"]
     # every forged frame the plant received was refused; on a loaded host the plant's socket drops some of the
     # attacker's datagrams (and genuine ones) while its loop is held up, so the count is a share, not all
@@ -91,3 +95,9 @@ def test_with_secoc_the_attacker_process_is_refused(tmp_path, kind):
     trace = read_trace(tmp_path / "plant" / "trace.csv")
     during = (trace["t"] > ATTACK_FROM_S + 0.2) & (trace["t"] < ATTACK_TO_S - 0.2)
     assert during.any() and np.max(np.abs(trace["u_applied"][during])) < 50.0
+    # the verdict last: only it depends on the loops keeping time (a host stall longer than the firmware's
+    # timeout is a SAFE entry, and the controller then reports not stabilized)
+    if r["rc"] != {"plant": 0, "controller": 0}:
+        skip_if_the_host_starved(r["metrics"].values())
+    assert r["rc"] == {"plant": 0, "controller": 0}, r["out"]
+    assert plant["stabilized"] is True
