@@ -73,8 +73,7 @@ from can.interfaces.virtual import channels_lock as virtual_channels_lock
 
 from bus import fast
 from bus.errors import BusError, ConfigError
-from bus.timing import (FD_LENGTHS, IFS_BITS, TAIL_BITS, _fd_wire, _stuff_bits, fd_phase_bits, fd_wire_from_stuffing,
-                        frame_bits)
+from bus.timing import FD_LENGTHS, IFS_BITS, TAIL_BITS, _fd_wire, _stuff_bits, fd_phase_bits, frame_bits
 
 #: Failed attempts drawn when a frame is submitted: from TEC 0, the 32nd error puts its node bus-off.
 MAX_ATTEMPTS = 32
@@ -373,7 +372,7 @@ class Channel:
                  "_burst_left", "_bits_cache", "_c_stuff", "_p_attempt", "_fate", "_draws", "_jitter_only", "_random",
                  "_latency", "_jitter", "_ber", "_ifs_s", "_next_time", "_journal", "frames_sent",
                  "frames_delivered", "frames_dropped", "frames_corrupted", "retransmissions", "busy_time_s",
-                 "_latency_sum_s", "latency_max_s", "_fd", "_data_bit_s", "_classic_ids", "_c_fd_stuff", "__dict__")
+                 "_latency_sum_s", "latency_max_s", "_fd", "_data_bit_s", "_classic_ids", "_c_fd_wire", "__dict__")
 
     def __init__(self, config: ChannelConfig | None = None, *, log: Any = None,
                  nodes: tuple[str, ...] = NODES) -> None:
@@ -405,7 +404,7 @@ class Channel:
         self._bits_cache: dict[tuple[int, bytes], int] = {}  # payloads repeat while the pendulum is still
         self._c_stuff = _c_stuff_bits()  # stuff-bit counts in C (bus.fast), or None: the cache above
         mod = fast.module()
-        self._c_fd_stuff = getattr(mod, "fd_stuff_bits", None)  # the same for CAN FD frames (None: bus.timing)
+        self._c_fd_wire = getattr(mod, "fd_wire", None)  # the same for CAN FD frames (None: bus.timing)
         self._p_attempt: dict[int, float] = {}  # frame bits -> probability that an attempt is hit
         self._fate = (config.burst_drop_rate, config.burst_length, config.drop_rate, config.latency_s,
                       config.jitter_s, config.payload_fault_rate, config.bit_error_rate)
@@ -521,9 +520,9 @@ class Channel:
     def _fd_bits(self, can_id: int, data: bytes, esi: bool) -> tuple[int, int, int]:
         """(bits with the IFS, bits through BRS, data-phase bits) of an FD frame (:func:`bus.timing._fd_wire`),
         counted in C where the bus extension is built, else cached by payload as the classical counts are."""
-        c_fd = self._c_fd_stuff
+        c_fd = self._c_fd_wire
         if c_fd is not None and 0 <= can_id <= 0x7FF and len(data) in FD_LENGTHS:
-            return fd_wire_from_stuffing(len(data), *c_fd(can_id, data, True, esi))
+            return c_fd(can_id, data, True, esi)
         key = (can_id, bytes(data), esi)
         wire = self._bits_cache.get(key)
         if wire is None:
@@ -742,7 +741,8 @@ class Channel:
         self._pending -= 1
         if not commit:
             self._journal.append((tx, entry))
-        on_bus = f.bits * bit_s if not f.fast else self._fd_time(f, f.bits)
+        # (the whole frame: _fd_time(f, f.bits), inline; the same arithmetic)
+        on_bus = f.bits * bit_s if not f.fast else (f.bits - f.fast) * bit_s + f.fast * self._data_bit_s
         end = start + on_bus
         eof = end - self._ifs_s
         self._free_at = end

@@ -157,17 +157,20 @@ def mac(key: SecOCKey, data_id: int, authentic: bytes, fv: int) -> bytes:
 class SecOCTx:
     """The sender's side of one message: ``protect`` secures each authentic PDU with the next FV."""
 
-    __slots__ = ("_mac", "fv", "length", "_pad")
+    __slots__ = ("_mac", "_copy", "_prefix", "fv", "length", "_pad")
 
     def __init__(self, key: SecOCKey, data_id: int, authentic_length: int) -> None:
         self._mac = _Mac(key, data_id)
+        self._copy, self._prefix = self._mac._copy, self._mac._prefix  # _Mac.truncated, inline below: per frame
         self.fv = 0  # the last FV sent
         self.length = secured_length(authentic_length)
         self._pad = bytes(self.length - authentic_length - OVERHEAD_BYTES)
 
     def protect(self, authentic: bytes) -> bytes:
         fv = self.fv = (self.fv + 1) & FV_MAX
-        return authentic + bytes((fv & 0xFF,)) + self._mac.truncated(authentic, fv) + self._pad
+        c = self._copy()
+        c.update(self._prefix + authentic + fv.to_bytes(4, "big"))
+        return authentic + bytes((fv & 0xFF,)) + c.finalize()[:MAC_TRUNC_BYTES] + self._pad
 
 
 class SecOCRx:
@@ -175,12 +178,14 @@ class SecOCRx:
     (counted in ``counts``: ok, mac_failed, freshness_failed); out of step with its sender it synchronises as the
     module docstring says."""
 
-    __slots__ = ("_mac", "_fv", "window", "_n", "length", "counts", "_zeros", "_misses", "_pending", "_joined")
+    __slots__ = ("_mac", "_copy", "_prefix", "_fv", "window", "_n", "length", "counts", "_zeros", "_misses",
+                 "_pending", "_joined")
 
     def __init__(self, key: SecOCKey, data_id: int, authentic_length: int, window: int = DEFAULT_WINDOW) -> None:
         if isinstance(window, bool) or not isinstance(window, int) or not 1 <= window <= 255:
             raise ConfigError(f"bus.secoc_window must be an integer in [1, 255], got {window!r}")
         self._mac = _Mac(key, data_id)
+        self._copy, self._prefix = self._mac._copy, self._mac._prefix  # _Mac.truncated, inline in verify
         self._fv = 0  # the last FV accepted
         self._joined = False  # a frame was accepted since the start or the last resume (fv set)
         self.window = window
@@ -212,7 +217,9 @@ class SecOCRx:
         authentic = bytes(pdu[:n])
         mac = bytes(pdu[n + 1:n + OVERHEAD_BYTES])
         if fv - last <= self.window and fv <= FV_MAX:
-            if _equal(self._mac.truncated(authentic, fv), mac):  # accepted (_accept, inline: every frame)
+            c = self._copy()
+            c.update(self._prefix + authentic + fv.to_bytes(4, "big"))
+            if _equal(c.finalize()[:MAC_TRUNC_BYTES], mac):  # accepted (_accept, inline: every frame)
                 self._fv, self._joined, self._misses, self._pending = fv, True, 0, 0
                 self.counts[OK] += 1
                 return authentic

@@ -11,7 +11,7 @@ from e2e.crc import calculate_crc8
 from test_bus_timing import _reference_frame
 
 from bus import fast
-from bus.timing import FD_LENGTHS, _fd_stuff_bits, _stuff_bits
+from bus.timing import FD_LENGTHS, _fd_stuff_bits, _fd_wire, _stuff_bits
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
 
@@ -86,10 +86,13 @@ def test_fd_stuff_bits_equal_the_python_tables(ext):
         brs, esi = rng.random() < 0.7, rng.random() < 0.3
         assert ext.fd_stuff_bits(can_id, data, brs, esi) == _fd_stuff_bits(can_id, data, brs, esi), (
             hex(can_id), data.hex(), brs, esi)
+        assert ext.fd_wire(can_id, data, brs, esi) == _fd_wire(can_id, data, brs, esi)
     with pytest.raises(ValueError, match="got 256 and 9"):
         ext.fd_stuff_bits(0x100, bytes(9), True, False)
     with pytest.raises(ValueError, match="got 2048 and 0"):
         ext.fd_stuff_bits(0x800, b"", True, False)
+    with pytest.raises(ValueError, match="fd_wire: .* got 256 and 13"):
+        ext.fd_wire(0x100, bytes(13), True, False)
 
 
 @pytest.mark.parametrize("call, message", [
