@@ -289,7 +289,7 @@ class RealtimeLink:
                         self._log.on_message_received(msg)
                     continue
                 latency = msg.timestamp - sent.t
-                stats.on_frame(latency, msg.arbitration_id, bytes(msg.data))
+                stats.on_frame(msg.arbitration_id, bytes(msg.data))
                 if out is None:
                     continue
                 out.append(self._delivery(msg, sent.sender, node, t - latency, latency))
@@ -336,14 +336,11 @@ class _RealtimeStats:
         self.frames_sent = 0
         self.frames_delivered = 0
         self.frames_dropped = 0
-        self.busy_time_s = 0.0
-        self.latency_max_s = 0.0  # (each frame's latency goes to the run's buffers: nothing per frame kept here)
+        self.busy_time_s = 0.0  # (each frame's latency goes to the run's buffers: nothing per frame is kept here)
 
-    def on_frame(self, latency: float, can_id: int, data: bytes) -> None:
+    def on_frame(self, can_id: int, data: bytes) -> None:
         self.frames_delivered += 1
         if self._data_bitrate is None:
             self.busy_time_s += frame_bits(can_id, data) * self._bit_s
         else:
             self.busy_time_s += fd_frame_time_s(can_id, data, self._bitrate, self._data_bitrate)
-        if latency > self.latency_max_s:
-            self.latency_max_s = latency

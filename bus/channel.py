@@ -199,11 +199,10 @@ class Delivery:
 _new_object = object.__new__
 
 
-def _c_stuff_bits() -> Any:
-    """``fastbus.stuff_bits(can_id, data)`` (bus.fast), or None where the extension is not available (the
-    channel then counts with bus.timing's tables and caches the counts of repeated payloads)."""
-    mod = fast.module()
-    return mod.stuff_bits if mod is not None else None
+def _c_function(name: str) -> Any:
+    """``fastbus.<name>`` (bus.fast: ``stuff_bits``, ``fd_wire``), or None where the extension is not available
+    (the channel then counts with bus.timing's tables and caches the counts of repeated payloads)."""
+    return getattr(fast.module(), name, None)
 
 
 def data_frame(can_id: int, data: bytes, timestamp: float, *, is_rx: bool = False, fd: bool = False) -> can.Message:
@@ -402,9 +401,8 @@ class Channel:
         self._log_seq = 0
         self._burst_left = 0
         self._bits_cache: dict[tuple[int, bytes], int] = {}  # payloads repeat while the pendulum is still
-        self._c_stuff = _c_stuff_bits()  # stuff-bit counts in C (bus.fast), or None: the cache above
-        mod = fast.module()
-        self._c_fd_wire = getattr(mod, "fd_wire", None)  # the same for CAN FD frames (None: bus.timing)
+        self._c_stuff = _c_function("stuff_bits")  # stuff-bit counts in C (bus.fast), or None: the cache above
+        self._c_fd_wire = _c_function("fd_wire")  # a CAN FD frame's bit counts in C, or None: bus.timing
         self._p_attempt: dict[int, float] = {}  # frame bits -> probability that an attempt is hit
         self._fate = (config.burst_drop_rate, config.burst_length, config.drop_rate, config.latency_s,
                       config.jitter_s, config.payload_fault_rate, config.bit_error_rate)

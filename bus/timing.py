@@ -357,12 +357,8 @@ def _fd_phases(can_id: int, data: bytes, brs: bool, esi: bool, ifs: bool) -> tup
 def _fd_wire(can_id: int, data: bytes, brs: bool, esi: bool) -> tuple[int, int, int]:
     """(all bits with the IFS, bits from SOF through BRS with their stuff bits, bits of the data phase) of an FD
     frame, without argument checks."""
-    return fd_wire_from_stuffing(len(data), *_fd_stuff_bits(can_id, data, brs, esi))
-
-
-def fd_wire_from_stuffing(n: int, before_brs: int, stuffs: int) -> tuple[int, int, int]:
-    """:func:`_fd_wire` of an FD frame of ``n`` data bytes from its dynamic stuff bits (before BRS, all; as
-    :func:`_fd_stuff_bits` or the bus extension's ``fd_stuff_bits`` count them)."""
+    n = len(data)
+    before_brs, stuffs = _fd_stuff_bits(can_id, data, brs, esi)
     arb = FD_ARBITRATION_BITS + before_brs
     fast = FD_CONTROL_DATA_BITS + 8 * n + stuffs - before_brs + (
         FD_CRC17_FIELD_BITS if n <= 16 else FD_CRC21_FIELD_BITS)

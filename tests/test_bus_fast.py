@@ -11,7 +11,7 @@ from e2e.crc import calculate_crc8
 from test_bus_timing import _reference_frame
 
 from bus import fast
-from bus.timing import FD_LENGTHS, _fd_stuff_bits, _fd_wire, _stuff_bits
+from bus.timing import FD_LENGTHS, _fd_wire, _stuff_bits
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
 
@@ -75,22 +75,22 @@ def test_crc8_continues_the_register_as_autosar_does(ext, version):
         assert crc8(register, data, start) == expected
 
 
-def test_fd_stuff_bits_equal_the_python_tables(ext):
-    """The CAN FD count against bus.timing's (itself checked against a bit-level construction of the frame and
-    the kernel's bounds in tests/test_bus_timing_fd.py), over every FD length, both BRS and ESI values."""
+def test_fd_wire_equals_the_python_tables(ext):
+    """The CAN FD bit counts (through BRS, data phase, all) against bus.timing's (itself checked against a
+    bit-level construction of the frame and the kernel's bounds in tests/test_bus_timing_fd.py), over every FD
+    length, both BRS and ESI values."""
     rng = random.Random(11)
     for _ in range(20000):
         n = rng.choice(FD_LENGTHS)
         can_id = rng.choice((rng.randrange(0x800), 0x000, 0x7FF, 0x3E0))
         data = bytes(rng.choice((0x00, 0xFF, 0x0F, 0xF0, rng.randrange(256))) for _ in range(n))
         brs, esi = rng.random() < 0.7, rng.random() < 0.3
-        assert ext.fd_stuff_bits(can_id, data, brs, esi) == _fd_stuff_bits(can_id, data, brs, esi), (
+        assert ext.fd_wire(can_id, data, brs, esi) == _fd_wire(can_id, data, brs, esi), (
             hex(can_id), data.hex(), brs, esi)
-        assert ext.fd_wire(can_id, data, brs, esi) == _fd_wire(can_id, data, brs, esi)
     with pytest.raises(ValueError, match="got 256 and 9"):
-        ext.fd_stuff_bits(0x100, bytes(9), True, False)
+        ext.fd_wire(0x100, bytes(9), True, False)
     with pytest.raises(ValueError, match="got 2048 and 0"):
-        ext.fd_stuff_bits(0x800, b"", True, False)
+        ext.fd_wire(0x800, b"", True, False)
     with pytest.raises(ValueError, match="fd_wire: .* got 256 and 13"):
         ext.fd_wire(0x100, bytes(13), True, False)
 

@@ -6,13 +6,9 @@
  *                                    the other value, which counts towards the next run)
  *   crc8(crc, data, start) -> int    the CRC-8 of E2E Profile 1 (SAE J1850 polynomial 0x1D, no reflection, no
  *                                    final XOR here) continued from register crc over data[start:]
- *   fd_stuff_bits(can_id, data, brs, esi) -> (before_brs, dynamic)
- *                                    a CAN FD base-format frame's dynamic stuff bits (ISO 11898-1:2015, SOF
- *                                    through the last data bit): those sent before BRS, and all of them less
- *                                    one when the last data bit ends a run of five (the fixed stuff bit that
- *                                    opens the stuff count takes its place), as bus.timing._fd_stuff_bits
- *   fd_wire(can_id, data, brs, esi) -> (bits, before_brs_bits, data_phase_bits)
- *                                    the frame's bit counts from those, as bus.timing.fd_wire_from_stuffing
+ *   fd_wire(can_id, data, brs, esi) -> (bits, bits through BRS, data-phase bits)
+ *                                    a CAN FD base-format frame's bit counts, stuff bits included
+ *                                    (ISO 11898-1:2015), as bus.timing._fd_wire
  *
  * Integers only: no floating point, so the results are the same on every platform.
  */
@@ -94,35 +90,40 @@ static PyObject *stuff_bits(PyObject *self, PyObject *const *args, Py_ssize_t na
 
 #define FD_ARBITRATION_BITS 17 /* SOF, 11 ID bits, RRS, IDE, FDF, res, BRS: the bits at the nominal rate */
 
-/* the dynamic stuff bits of an FD frame: *before_brs and the return value (all, less the last one where the
- * fixed stuff bit takes its place); -1 with an exception set for bad arguments. n_out: the data length. */
-static long fd_stuffing(PyObject *const *args, Py_ssize_t nargs, const char *name, long *before_brs_out,
-                        Py_ssize_t *n_out) {
+/* bus.timing._fd_wire of a CAN FD base-format frame: (all bits with the 3-bit IFS, bits through BRS, bits of the
+ * data phase). Dynamic stuffing runs from SOF through the last data bit; a stuff bit after the first 16 bits is
+ * sent at the data rate, and where the last data bit ends a run of five the fixed stuff bit that opens the stuff
+ * count takes the dynamic one's place. Then 17 arbitration bits, 5 control bits (ESI, DLC), the data, the CRC
+ * field (stuff count, CRC-17 or CRC-21 with its fixed stuff bits, delimiter: 28 or 33 bits), 9 bits of ACK and
+ * EOF. */
+static PyObject *fd_wire(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
     if (nargs != 4) {
-        PyErr_Format(PyExc_TypeError, "%s(can_id, data, brs, esi) takes 4 arguments", name);
-        return -1;
+        PyErr_SetString(PyExc_TypeError, "fd_wire(can_id, data, brs, esi) takes 4 arguments");
+        return NULL;
     }
     long can_id = PyLong_AsLong(args[0]);
     if (can_id == -1 && PyErr_Occurred())
-        return -1;
+        return NULL;
     int brs = PyObject_IsTrue(args[2]), esi = PyObject_IsTrue(args[3]);
     if (brs < 0 || esi < 0)
-        return -1;
+        return NULL;
     Py_buffer buf;
     if (PyObject_GetBuffer(args[1], &buf, PyBUF_SIMPLE) < 0)
-        return -1;
+        return NULL;
     static const signed char dlc_of[65] = {
         0, 1, 2, 3, 4, 5, 6, 7, 8, -1, -1, -1, 9, -1, -1, -1, 10, -1, -1, -1, 11, -1, -1, -1, 12,
         -1, -1, -1, -1, -1, -1, -1, 13, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 14,
         -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 15};
     if (can_id < 0 || can_id > 0x7FF || buf.len > 64 || dlc_of[buf.len] < 0) {
         PyBuffer_Release(&buf);
-        PyErr_Format(PyExc_ValueError, "%s: an 11-bit identifier and a CAN FD length, got %ld and %zd", name,
+        PyErr_Format(PyExc_ValueError, "fd_wire: an 11-bit identifier and a CAN FD length, got %ld and %zd",
                      can_id, buf.len);
-        return -1;
+        return NULL;
     }
     const unsigned char *data = (const unsigned char *)buf.buf;
-    int dlc = dlc_of[buf.len];
+    Py_ssize_t n_data = buf.len;
+    int dlc = dlc_of[n_data];
     int header[22], n = 0;
     header[n++] = 0; /* SOF */
     for (int i = 10; i >= 0; --i)
@@ -137,7 +138,7 @@ static long fd_stuffing(PyObject *const *args, Py_ssize_t nargs, const char *nam
         header[n++] = (dlc >> i) & 1;
     int value = -1, count = 0, last = 0;
     long stuffs = 0, before_brs = 0, index = 0;
-    for (Py_ssize_t k = -1; k < buf.len; ++k) {
+    for (Py_ssize_t k = -1; k < n_data; ++k) {
         int bits = k < 0 ? n : 8;
         for (int i = 0; i < bits; ++i, ++index) {
             int bit = k < 0 ? header[i] : (data[k] >> (7 - i)) & 1;
@@ -158,34 +159,10 @@ static long fd_stuffing(PyObject *const *args, Py_ssize_t nargs, const char *nam
             }
         }
     }
-    *n_out = buf.len;
     PyBuffer_Release(&buf);
-    *before_brs_out = before_brs;
-    return stuffs - last;
-}
-
-static PyObject *fd_stuff_bits(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    (void)self;
-    long before_brs;
-    Py_ssize_t n;
-    long stuffs = fd_stuffing(args, nargs, "fd_stuff_bits", &before_brs, &n);
-    if (stuffs < 0)
-        return NULL;
-    return Py_BuildValue("(ll)", before_brs, stuffs);
-}
-
-/* bus.timing.fd_wire_from_stuffing of the same frame: (all bits with the 3-bit IFS, bits through BRS, bits of the
- * data phase): 17 arbitration bits, 5 control bits (ESI, DLC), the data, the CRC field (stuff count, CRC-17 or
- * CRC-21 with its fixed stuff bits, delimiter: 28 or 33 bits), 9 bits of ACK and EOF */
-static PyObject *fd_wire(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    (void)self;
-    long before_brs;
-    Py_ssize_t n;
-    long stuffs = fd_stuffing(args, nargs, "fd_wire", &before_brs, &n);
-    if (stuffs < 0)
-        return NULL;
+    stuffs -= last;
     long arb = FD_ARBITRATION_BITS + before_brs;
-    long fast = 5 + 8 * (long)n + stuffs - before_brs + (n <= 16 ? 28 : 33);
+    long fast = 5 + 8 * (long)n_data + stuffs - before_brs + (n_data <= 16 ? 28 : 33);
     return Py_BuildValue("(lll)", arb + fast + 9 + 3, arb, fast);
 }
 
@@ -225,8 +202,6 @@ static PyMethodDef methods[] = {
      "crc8(crc, data, start): the CRC-8 (0x1D) register continued over data[start:]"},
     {"fd_wire", (PyCFunction)(void (*)(void))fd_wire, METH_FASTCALL,
      "fd_wire(can_id, data, brs, esi): (bits with the IFS, bits through BRS, data-phase bits) of a CAN FD frame"},
-    {"fd_stuff_bits", (PyCFunction)(void (*)(void))fd_stuff_bits, METH_FASTCALL,
-     "fd_stuff_bits(can_id, data, brs, esi): (stuff bits before BRS, dynamic stuff bits) of a CAN FD frame"},
     {NULL, NULL, 0, NULL},
 };
 
