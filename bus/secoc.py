@@ -48,8 +48,8 @@ DATA_ID_ATTRIBUTE = "SecOC_DataID"
 #: The rig's SecOC data IDs where the DBC defines none (the packaged DBC leaves the attribute out, so that the
 #: DBC of a run without SecOC stays as it was); written into the run's DBC when SecOC is on.
 DEFAULT_DATA_IDS = {"EncoderAngle": 0x5101, "ForceCommand": 0x5102, "ControllerStatus": 0x5103}
-#: Default freshness window: a frame may be this many frames ahead of the last one accepted. More lost frames
-#: in a row than this and the stream does not resynchronise (every later FV is refused); 64 frames are 64 ms at
+#: Default freshness window: a frame may be this many frames ahead of the last one accepted. More refused in a
+#: row than this and the receiver joins the stream again by search (:data:`SYNC_SPAN`); 64 frames are 64 ms at
 #: 1 kHz, three times the firmware's timeout and the motor driver's watchdog, which act long before.
 DEFAULT_WINDOW = 64
 #: An out-of-step receiver searches this many candidate FVs 256 apart: it joins a stream up to 16,384 frames
@@ -238,7 +238,7 @@ class SecOCRx:
             cand = fv + (j << 8)
             if cand > FV_MAX:
                 break
-            if hmac.compare_digest(self._mac.truncated(authentic, cand), mac):
+            if _equal(self._mac.truncated(authentic, cand), mac):
                 if pending and 0 < cand - pending <= self.window:
                     return self._accept(cand, authentic)
                 self._pending = cand

@@ -342,9 +342,8 @@ static void secoc_protect(cfw_frame_t *f, uint16_t data_id, uint32_t *fv_last, u
 }
 
 /* Out of step with the sender (nothing accepted since cfw_init or a resumed FV, or secoc_window frames refused
- * in a row), the receiver
- * tries SECOC_SYNC_SPAN candidate FVs 256 apart and accepts a frame when a second one verifies within the window
- * above the first (bus/secoc.py, SYNC_SPAN). */
+ * in a row), the receiver tries SECOC_SYNC_SPAN candidate FVs 256 apart and accepts a frame when a second one
+ * verifies within the window above the first (bus/secoc.py, SYNC_SPAN). */
 #define SECOC_SYNC_SPAN 64u
 
 static int secoc_mac_ok(const uint8_t *data, uint32_t n, uint64_t fv) {

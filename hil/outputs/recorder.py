@@ -331,7 +331,7 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
     if buffers.frame_t:
         values[LATENCY.entity] = np.asarray(buffers.frame_latency, dtype=float) * 1e6
     if buffers.secoc_bursts:
-        values[SECOC_BURSTS.entity] = np.asarray([n for _, n in buffers.secoc_bursts], dtype=float)
+        values[SECOC_BURSTS.entity] = _burst_frames(buffers.secoc_bursts)
     rec = rr.RecordingStream(application_id, recording_id=recording_name)
     rec.save(str(path), default_blueprint=blueprint(values))
     if t.size == 0:  # interrupted before the first tick: an empty recording with its blueprint
@@ -351,6 +351,11 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
     _close(rec)
 
 
+def _burst_frames(bursts: Sequence[tuple[float, int]]) -> np.ndarray:
+    """The frames refused in a row of each SecOC burst, the values of :data:`SECOC_BURSTS`."""
+    return np.asarray([n for _, n in bursts], dtype=float)
+
+
 def _write_bursts(rec: Any, bursts: Sequence[tuple[float, int]]) -> None:
     """The SecOC bursts: points (frames refused in a row) and a warning line each, at their start times."""
     import rerun as rr  # only when a recording is written: rerun is a large import
@@ -358,7 +363,7 @@ def _write_bursts(rec: Any, bursts: Sequence[tuple[float, int]]) -> None:
     if not bursts:
         return
     t = np.asarray([b[0] for b in bursts], dtype=float)
-    n = np.asarray([b[1] for b in bursts], dtype=float)
+    n = _burst_frames(bursts)
     rec.log(SECOC_BURSTS.entity, rr.SeriesPoints(names=SECOC_BURSTS.legend, colors=[SECOC_BURSTS.color],
                                                   marker_sizes=3.0), static=True)
     rec.send_columns(SECOC_BURSTS.entity, indexes=[_time_column(t)], columns=rr.Scalars.columns(scalars=n))
@@ -511,7 +516,7 @@ class StreamedRecording:
 
         _write_bursts(self._rec, secoc_bursts)
         if secoc_bursts:
-            self._extend(SECOC_BURSTS.entity, np.asarray([n for _, n in secoc_bursts], dtype=float))
+            self._extend(SECOC_BURSTS.entity, _burst_frames(secoc_bursts))
 
         for s, v in can_node_series(can_error_history, t) if t.size else []:
             self._rec.log(s.entity, rr.SeriesLines(names=s.legend, colors=[s.color]), static=True)

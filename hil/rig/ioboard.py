@@ -75,8 +75,7 @@ class IoBoard:
         without SecOC)."""
         if self._secure_rx is None:
             return None
-        self._end_burst()
-        bursts = [b for b in self.secoc_bursts if b[1] >= SECOC_BURST_FRAMES]
+        bursts = self.secoc_burst_list()
         return {**self._secure_rx.status(), "bursts": len(bursts),
                 "longest_burst_frames": max((b[1] for b in self.secoc_bursts), default=0),
                 "first_burst_s": bursts[0][0] if bursts else None}
