@@ -43,7 +43,7 @@ from hil.rig import signals
 from hil.rig.disturbance import HeldSignal, white_noise_samples
 from hil.rig.scenario import Scenario
 from hil.rig.wiring import (channel_config, codec_config, make_firmware, make_ioboard, plant_params_and_start,
-                            restbus_plan, rig_messages)
+                            restbus_plan, rig_acceptance_filters)
 from plant_fmu.build import build_fmu
 from plant_fmu.wrapper import FmuPlant
 
@@ -184,9 +184,8 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         wall0 = time.perf_counter()
         started, report, loop, sender = -1.0, {}, None, None
         try:
-            if plan is not None:  # the vehicle's other ECUs: a process of their own, off the loop's CPU, from now
-                sender = RestbusSender(plan, bus_args(sc), t_end=sc["run.wait_s"] + sc["run.duration_s"] + 1.0,
-                                       spin_s=sc["run.spin_s"], cpus=rt.writer_cpus(node.cpu) or ())
+            if plan is not None:  # the vehicle's other ECUs, from now (they do not wait for the controller)
+                sender = restbus_sender(sc, plan, node.cpu, t_end=sc["run.wait_s"] + sc["run.duration_s"] + 1.0)
                 sender.start(time.time())
             with rt.realtime_section(node.cpu, sc["run.rt_priority"], sc["run.idle_latency_us"]) as report:
                 node.start_clock()
@@ -235,9 +234,15 @@ def _rig_ids_only(sc: Scenario, bus: can.BusABC) -> Any:
     if plan is None:
         return None
     channel_config(sc, plan)  # an overloaded bus is refused here
-    bus.set_filters([{"can_id": can_id, "can_mask": 0x7FF, "extended": False}
-                     for _, can_id, _, _ in rig_messages(sc)])
+    bus.set_filters(rig_acceptance_filters(sc))
     return plan
+
+
+def restbus_sender(sc: Scenario, plan: Any, loop_cpu: int | None, *, t_end: float) -> RestbusSender:
+    """The restbus on the scenario's python-can bus: a process of its own, off the loop's CPU ``loop_cpu``,
+    sending until schedule time ``t_end``."""
+    return RestbusSender(plan, bus_args(sc), t_end=t_end, spin_s=sc["run.spin_s"],
+                         cpus=rt.writer_cpus(loop_cpu) or ())
 
 
 def _resume_freshness(sc: Scenario, side: str, end: Any) -> FreshnessStore | None:

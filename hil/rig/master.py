@@ -501,15 +501,12 @@ def _realtime_link(sc: Scenario) -> Any:
 def _restbus_sender(sc: Scenario, plan: Any, link: Any) -> Any:
     """The restbus of a run on a real bus: a process of its own off the loop's CPU; the plant's bus, whose
     frames wake the loop, then takes the rig's IDs only (an acceptance filter, as a plant's controller has)."""
-    from bus.restbus import RestbusSender
-    from hil.realtime.nodes import bus_args
-    from hil.rig.wiring import rig_messages
+    from hil.realtime.nodes import restbus_sender
+    from hil.rig.wiring import rig_acceptance_filters
 
-    ids = [can_id for _, can_id, _, _ in rig_messages(sc)]
     link.log_foreign = frozenset(m.frame_id for m in plan.messages)  # in the CAN log, as the controller receives them
-    link.bus("plant").set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
-    return RestbusSender(plan, bus_args(sc), t_end=sc["run.duration_s"], spin_s=sc["run.spin_s"],
-                         cpus=rt.writer_cpus(rt.pick_cpu(sc["run.cpu"])) or ())
+    link.bus("plant").set_filters(rig_acceptance_filters(sc))
+    return restbus_sender(sc, plan, rt.pick_cpu(sc["run.cpu"]), t_end=sc["run.duration_s"])
 
 
 @contextlib.contextmanager

@@ -107,6 +107,12 @@ def rig_messages(sc: Scenario) -> list[tuple[str, int, int, float]]:
             ("ControllerStatus", layout.status_id, size(layout.status_dlc), status_period_s())]
 
 
+def rig_acceptance_filters(sc: Scenario) -> list[dict[str, Any]]:
+    """python-can filters that pass the rig's frames only (as a node's CAN controller filters): on a bus with a
+    restbus, the vehicle's traffic then does not wake the loop."""
+    return [{"can_id": can_id, "can_mask": 0x7FF, "extended": False} for _, can_id, _, _ in rig_messages(sc)]
+
+
 def restbus_plan(sc: Scenario) -> Any:
     """The restbus of a scenario (bus.restbus), or None without ``restbus.dbc``: its DBC read, its messages
     chosen and checked against the rig's (an ID of the rig's own is refused unless excluded)."""
