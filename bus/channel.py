@@ -75,6 +75,8 @@ from bus import fast
 from bus.errors import BusError, ConfigError
 from bus.timing import FD_LENGTHS, IFS_BITS, TAIL_BITS, _fd_wire, _stuff_bits, fd_phase_bits, frame_bits
 
+_FD_LENGTH_SET = frozenset(FD_LENGTHS)  # the FD payload lengths, for a membership test per frame
+
 #: Failed attempts drawn when a frame is submitted: from TEC 0, the 32nd error puts its node bus-off.
 MAX_ATTEMPTS = 32
 #: Bits an attempt by an error-active transmitter adds after the bit in error: error flag 6, delimiter 8, IFS 3.
@@ -467,7 +469,11 @@ class Channel:
             if msg.is_extended_id:
                 raise BusError(f"CAN FD frames with an extended identifier are not modelled, got {can_id:#x}")
             msg.is_fd = msg.bitrate_switch = True
-            bits, fd_arb, fast = self._fd_bits(can_id, data, False)
+            c_fd = self._c_fd_wire
+            if c_fd is not None and 0 <= can_id <= 0x7FF and n in _FD_LENGTH_SET:  # _fd_bits, inline: every frame
+                bits, fd_arb, fast = c_fd(can_id, data, True, False)
+            else:
+                bits, fd_arb, fast = self._fd_bits(can_id, data, False)
         elif msg.is_extended_id or not (0 <= can_id <= 0x7FF and n <= 8):
             bits = frame_bits(can_id, data, extended=msg.is_extended_id)  # raises the BusError that names the field
         elif self._c_stuff is not None:  # frame_bits, its argument check and sum inline; stuff bits in C
@@ -519,7 +525,7 @@ class Channel:
         """(bits with the IFS, bits through BRS, data-phase bits) of an FD frame (:func:`bus.timing._fd_wire`),
         counted in C where the bus extension is built, else cached by payload as the classical counts are."""
         c_fd = self._c_fd_wire
-        if c_fd is not None and 0 <= can_id <= 0x7FF and len(data) in FD_LENGTHS:
+        if c_fd is not None and 0 <= can_id <= 0x7FF and len(data) in _FD_LENGTH_SET:
             return c_fd(can_id, data, True, esi)
         key = (can_id, bytes(data), esi)
         wire = self._bits_cache.get(key)

@@ -168,9 +168,10 @@ class SecOCTx:
 
     def protect(self, authentic: bytes) -> bytes:
         fv = self.fv = (self.fv + 1) & FV_MAX
+        full = fv.to_bytes(4, "big")
         c = self._copy()
-        c.update(self._prefix + authentic + fv.to_bytes(4, "big"))
-        return authentic + bytes((fv & 0xFF,)) + c.finalize()[:MAC_TRUNC_BYTES] + self._pad
+        c.update(b"".join((self._prefix, authentic, full)))
+        return b"".join((authentic, full[3:], c.finalize()[:MAC_TRUNC_BYTES], self._pad))
 
 
 class SecOCRx:
@@ -215,10 +216,10 @@ class SecOCRx:
         if fv <= last:
             fv += 0x100
         authentic = bytes(pdu[:n])
-        mac = bytes(pdu[n + 1:n + OVERHEAD_BYTES])
+        mac = pdu[n + 1:n + OVERHEAD_BYTES]
         if fv - last <= self.window and fv <= FV_MAX:
             c = self._copy()
-            c.update(self._prefix + authentic + fv.to_bytes(4, "big"))
+            c.update(b"".join((self._prefix, authentic, fv.to_bytes(4, "big"))))
             if _equal(c.finalize()[:MAC_TRUNC_BYTES], mac):  # accepted (_accept, inline: every frame)
                 self._fv, self._joined, self._misses, self._pending = fv, True, 0, 0
                 self.counts[OK] += 1
@@ -228,7 +229,7 @@ class SecOCRx:
             status = FRESHNESS_FAILED
         if self._joined and self._misses < self.window:
             return self._refuse(status)
-        return self._synchronise(fv, authentic, mac, status)
+        return self._synchronise(fv, authentic, bytes(mac), status)
 
     def _synchronise(self, fv: int, authentic: bytes, mac: bytes, status: int) -> bytes | None:
         """Out of step: the frame at the first candidate FV that verifies (beyond the window too); accepted when

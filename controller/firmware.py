@@ -248,14 +248,14 @@ class Firmware:
         else:
             self.u_cmd = u = 0.0
             mode = MODE_FAULT if state == STATE_FAULT else MODE_SAFE
-        out = [(self._force_id, self._force_tx.pack(u, mode))]
+        force = self._force_tx.pack(u, mode)
+        secure = self._secure_force
+        out = [(self._force_id, force if secure is None else secure.protect(force))]
         if self._t_status is None or t >= self._t_status:
-            out.append((self._status_id, self._status_tx.pack(state, self.crc_errors, self.counter_errors,
-                                                              self.timeouts, self.tick_overruns, self.trip_reason)))
+            status = self._status_tx.pack(state, self.crc_errors, self.counter_errors, self.timeouts,
+                                          self.tick_overruns, self.trip_reason)
+            out.append((self._status_id, status if secure is None else self._secure_status.protect(status)))
             self._t_status = t + self.status_period_s
-        if self._secure_force is not None:
-            out = [(can_id, (self._secure_force if can_id == self._force_id else self._secure_status).protect(data))
-                   for can_id, data in out]
         return out
 
     def secoc_status(self) -> dict[str, int] | None:

@@ -111,7 +111,8 @@ class IoBoard:
                 self.secoc_failed_run += 1
                 self.frames_rejected += 1
                 return RX_AUTH_FAILED
-            self._end_burst()
+            if self.secoc_failed_run:
+                self._end_burst()
             data = authentic
         status = self._rx.unpack(data)
         if not usable(status):
