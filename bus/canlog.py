@@ -24,7 +24,7 @@ end of the error frame in ``frameLengthInNs``, and the ID, DLC and data of the f
 frame its DLC code and first 8 bytes: CAN_ERROR_EXT holds no more). ASC has no such fields: an error frame is
 the plain ``ErrorFrame`` line.
 
-CAN FD frames (``is_fd``) are written as python-can writes them: BLF CAN_FD_MESSAGE_64 objects, ASC ``CANFD``
+CAN FD frames (``is_fd``) are written as python-can writes them: BLF CAN_FD_MESSAGE objects, ASC ``CANFD``
 lines (bit rate switch, ESI, DLC code and length), MF4 data frames with EDL, BRS and ESI set.
 
 MF4 (ASAM MDF 4.10, python-can's MF4Writer over asammdf): frames in the standard bus-logging groups
@@ -142,7 +142,7 @@ class CanLogWriter(can.Listener):
                     # a bus's channel name ("vcan0", a virtual channel): the log numbers its one channel
                     # itself, and python-can's writers would parse the name for every frame
                     msg.channel = None
-                if blf and not msg.is_error_frame and not msg.is_fd and not isinstance(msg, BusStateChange):
+                if blf and not msg.is_error_frame and not isinstance(msg, BusStateChange):
                     frames.append(msg)
                     continue
                 if frames:
@@ -220,7 +220,13 @@ def error_ext_fields(msg: can.Message) -> tuple[int, int, int, int]:
 _BLF_CAN_MESSAGE = struct.Struct("<" + "".join(s.format.lstrip("<") for s in (
     _blf.OBJ_HEADER_BASE_STRUCT, _blf.OBJ_HEADER_V1_STRUCT, _blf.CAN_MSG_STRUCT)))
 _BLF_OBJ_HEADER_SIZE = _blf.OBJ_HEADER_BASE_STRUCT.size + _blf.OBJ_HEADER_V1_STRUCT.size
+# ... and of a CAN_FD_MESSAGE object (84 bytes of frame: no padding)
+_BLF_CAN_FD_MESSAGE = struct.Struct("<" + "".join(s.format.lstrip("<") for s in (
+    _blf.OBJ_HEADER_BASE_STRUCT, _blf.OBJ_HEADER_V1_STRUCT, _blf.CAN_FD_MSG_STRUCT)))
+assert _blf.CAN_FD_MSG_STRUCT.size % 4 == 0
 _BLF_CAN_MESSAGE_TYPE, _BLF_TIME_ONE_NANS = _blf.CAN_MESSAGE, _blf.TIME_ONE_NANS
+_BLF_CAN_FD_MESSAGE_TYPE, _BLF_EDL, _BLF_BRS, _BLF_ESI = _blf.CAN_FD_MESSAGE, _blf.EDL, _blf.BRS, _blf.ESI
+_BLF_FD_DLC = tuple(can.util.len2dlc(n) for n in range(65))  # python-can's DLC code of each FD length
 _BLF_CAN_MSG_EXT, _BLF_REMOTE_FLAG, _BLF_DIR = _blf.CAN_MSG_EXT, _blf.REMOTE_FLAG, _blf.DIR
 
 
@@ -236,7 +242,7 @@ class _BlfWriter(can.BLFWriter):
             if getattr(msg, "error_code", None) is None:
                 super().on_message_received(msg)
                 return
-        elif not msg.is_fd and (msg.channel is None or type(msg.channel) is int) and msg.timestamp is not None:
+        elif (msg.channel is None or type(msg.channel) is int) and msg.timestamp is not None:
             self._add_can_message(msg)
             return
         else:
@@ -258,31 +264,43 @@ class _BlfWriter(can.BLFWriter):
         self._add_object(BLF_CAN_DRIVER_ERROR, body, msg.timestamp)
 
     def add_can_messages(self, msgs: list[can.Message]) -> None:
-        """:meth:`_add_can_message` for each of ``msgs`` (classical data or remote frames, channel ``None`` or an
-        int), in order, with the writer's members read once: the same objects, containers and header."""
+        """:meth:`_add_can_message` for each of ``msgs`` (classical or FD data frames, classical remote frames,
+        channel ``None`` or an int), in order, with the writer's members read once: the same objects, containers
+        and header."""
         start = self.start_timestamp
         if start is None:
             start = self.start_timestamp = int(msgs[0].timestamp * 1000) / 1000
         pack, size, limit, own = _BLF_CAN_MESSAGE.pack, _BLF_CAN_MESSAGE.size, self.max_container_size, self.channel
+        pack_fd, size_fd = _BLF_CAN_FD_MESSAGE.pack, _BLF_CAN_FD_MESSAGE.size
         for msg in msgs:
             ns = int((msg.timestamp - start) * 1e9)
             flags = _BLF_REMOTE_FLAG if msg.is_remote_frame else 0
             if not msg.is_rx:
                 flags |= _BLF_DIR
-            self._buffer.append(pack(  # _flush() replaces the buffer list: looked up each time
-                b"LOBJ", _BLF_OBJ_HEADER_SIZE, 1, size, _BLF_CAN_MESSAGE_TYPE, _BLF_TIME_ONE_NANS, 0, 0,
-                ns if ns > 0 else 0, own if msg.channel is None else msg.channel + 1, flags, msg.dlc,
-                msg.arbitration_id | (_BLF_CAN_MSG_EXT if msg.is_extended_id else 0), bytes(msg.data)))
-            self._buffer_size += size
+            channel = own if msg.channel is None else msg.channel + 1
+            arb_id = msg.arbitration_id | (_BLF_CAN_MSG_EXT if msg.is_extended_id else 0)
+            data = bytes(msg.data)
+            if msg.is_fd:
+                fd_flags = _BLF_EDL | (_BLF_BRS if msg.bitrate_switch else 0) | (
+                    _BLF_ESI if msg.error_state_indicator else 0)
+                self._buffer.append(pack_fd(  # _flush() replaces the buffer list: looked up each time
+                    b"LOBJ", _BLF_OBJ_HEADER_SIZE, 1, size_fd, _BLF_CAN_FD_MESSAGE_TYPE, _BLF_TIME_ONE_NANS, 0, 0,
+                    ns if ns > 0 else 0, channel, flags, _BLF_FD_DLC[msg.dlc], arb_id, 0, 0, fd_flags, len(data), data))
+                self._buffer_size += size_fd
+            else:
+                self._buffer.append(pack(
+                    b"LOBJ", _BLF_OBJ_HEADER_SIZE, 1, size, _BLF_CAN_MESSAGE_TYPE, _BLF_TIME_ONE_NANS, 0, 0,
+                    ns if ns > 0 else 0, channel, flags, msg.dlc, arb_id, data))
+                self._buffer_size += size
             if self._buffer_size >= limit:
                 self._flush()
         self.stop_timestamp = msgs[-1].timestamp
         self.object_count += len(msgs)
 
     def _add_can_message(self, msg: can.Message) -> None:
-        """A classical data or remote frame as python-can's ``on_message_received`` and ``_add_object`` write it
-        (CAN_MESSAGE: object header, its V1 time header and the frame, 48 bytes, no padding): the batch of one
-        of :meth:`add_can_messages`."""
+        """A data or remote frame as python-can's ``on_message_received`` and ``_add_object`` write it (object
+        header, its V1 time header and the frame: CAN_MESSAGE, 48 bytes, or CAN_FD_MESSAGE, 116 bytes; no
+        padding): the batch of one of :meth:`add_can_messages`."""
         self.add_can_messages([msg])
 
 

@@ -269,24 +269,43 @@ def test_logs_read_back_frame_for_frame(tmp_path: Path, suffix: str) -> None:
     assert sum(w.is_error_frame for w in written) == ch.retransmissions
 
 
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def _blf_frame(i: int) -> can.Message:
+    if i % 4 == 1:  # a CAN FD frame: every length, bit rate switch and ESI each way
+        n = FD_LENGTHS[i % len(FD_LENGTHS)]
+        return can.Message(timestamp=1.5 + 1e-4 * i, arbitration_id=0x200 + i % 0x500, is_extended_id=False,
+                           is_fd=True, bitrate_switch=bool(i % 3), error_state_indicator=i % 5 == 1,
+                           data=bytes((i + k) & 0xFF for k in range(n)), is_rx=bool(i % 2),
+                           channel=None if i % 5 else 2)
+    return can.Message(timestamp=1.5 + 1e-4 * i, arbitration_id=(0x100 + i) if i % 3 else 0x1ABCDE0 + i,
+                       is_extended_id=not i % 3, is_remote_frame=i % 7 == 0, dlc=i % 9,
+                       data=None if i % 7 == 0 else bytes(range(i % 9)), is_rx=bool(i % 2),
+                       channel=None if i % 5 else 2)
+
+
 def test_blf_data_frames_are_python_cans_bytes(tmp_path: Path) -> None:
     """Data and remote frames (standard and extended IDs, Rx and Tx, short and empty payloads, a channel number)
-    come out exactly as python-can's own BLF writer writes them."""
-    frames = [can.Message(timestamp=1.5 + 1e-4 * i, arbitration_id=(0x100 + i) if i % 3 else 0x1ABCDE0 + i,
-                          is_extended_id=not i % 3, is_remote_frame=i % 7 == 0, dlc=i % 9,
-                          data=None if i % 7 == 0 else bytes(range(i % 9)), is_rx=bool(i % 2),
-                          channel=None if i % 5 else 2)
-              for i in range(3000)]  # more than one compressed container
+    and CAN FD frames (every length, BRS and ESI set and clear) come out exactly as python-can's own BLF writer
+    writes them, one frame at a time and in the channel's batches."""
+    frames = [_blf_frame(i) for i in range(3000)]  # more than one compressed container
+    assert sum(m.is_fd for m in frames) == 750
     ours, ref = tmp_path / "ours.blf", tmp_path / "ref.blf"
     with CanLogWriter(ours, origin=0.0) as log:
         for m in frames:
             log.write(m)
+    batched = tmp_path / "batched.blf"
+    with CanLogWriter(batched, origin=0.0) as log:
+        for k in range(0, len(frames), 256):
+            log.write_many([_blf_frame(i) for i in range(k, min(k + 256, len(frames)))])
     writer = can.BLFWriter(str(ref), channel=1, compression_level=1)
     writer.start_timestamp = 0.0  # as CanLogWriter starts a simulation-time log
     for m in frames:
         writer.on_message_received(m)
     writer.stop()
     assert ours.read_bytes() == ref.read_bytes()
+    assert batched.read_bytes() == ref.read_bytes()
 
 
 @pytest.mark.parametrize("suffix", [".blf", ".asc"])

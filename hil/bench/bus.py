@@ -5,13 +5,17 @@ All figures come from one run; ratios compare against cantools' own encode/decod
 faulty runs against the same run without faults. Target (fault confinement): a 10 s `hard` run at
 bus.bit_error_rate = 0.1 within 3x the wall time of the same run at 0. SecOC: protect and verify per frame in
 Python (bus.secoc) and in the C firmware (a tick with one secured EncoderAngle received, against the same tick
-without SecOC); target: a default run on CAN FD with SecOC within 1.3x the wall time of the default run.
+without SecOC); target: a default run on CAN FD with SecOC within 1.3x the wall time of the default run, as the
+loop alone and as the whole `cartpole-hil run` process (the verdict is on the best round: the least disturbed).
 """
 from __future__ import annotations
 
 import argparse
 import math
 import os
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -34,7 +38,7 @@ from hil.rig.scenario import load_scenario
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=20_000, help="frames (or frame pairs) per measurement")
     parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds of the faulty-bus runs")
-    parser.add_argument("--repeat", type=int, default=3, help="rounds of the faulty-bus runs (best is kept)")
+    parser.add_argument("--repeat", type=int, default=5, help="rounds of the faulty-bus runs and the SecOC runs")
 
 
 def _per_call_us(fn: Callable[[int], None], n: int, repeat: int = 3) -> float:
@@ -161,18 +165,41 @@ def _secoc_firmware(cls: type, n: int, **kw) -> float:
     return per_tick(SecOCConfig(key=_BENCH_KEY)) - per_tick(None)
 
 
-def _run_ratio(duration: float, repeat: int, key_file: str) -> tuple[float, float]:
-    """Best-of-``repeat`` loop wall time of the default run, without files: classical CAN, and CAN FD with SecOC."""
+def _run_ratio(duration: float, repeat: int, key_file: str) -> tuple[list[float], list[float]]:
+    """Loop wall times of the default run without files in ``repeat`` interleaved rounds: classical CAN, and
+    CAN FD with SecOC."""
     plain = load_scenario(None, ["run.progress=false", f"run.duration_s={duration}"])
     secured = load_scenario(None, ["run.progress=false", f"run.duration_s={duration}", "bus.fd=true",
                                    "bus.secoc=true", f"bus.secoc_key_file={key_file}"])
     for sc in (plain, secured):
         run_scenario(sc.with_overrides({"run.duration_s": 0.1}), None, record=False)  # warm the caches
-    best = [math.inf, math.inf]
+    walls: tuple[list[float], list[float]] = ([], [])
     for _ in range(repeat):
         for i, sc in enumerate((plain, secured)):
-            best[i] = min(best[i], run_scenario(sc, None, record=False).metrics["wall_time_s"])
-    return best[0], best[1]
+            walls[i].append(run_scenario(sc, None, record=False).metrics["wall_time_s"])
+    return walls
+
+
+def _process_ratio(repeat: int, key_file: str, tmp: Path) -> tuple[list[float], list[float]]:
+    """Wall times of the whole default `cartpole-hil run` process, files and all, in ``repeat`` alternating
+    rounds: classical CAN, and CAN FD with SecOC."""
+    secured = ["--set", "bus.fd=true", "--set", "bus.secoc=true", "--set", f"bus.secoc_key_file={key_file}"]
+    walls: tuple[list[float], list[float]] = ([], [])
+    for k in range(repeat):
+        for i, extra in enumerate(([], secured)):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "hil.cli", "run", "--quiet", "--out", str(tmp / f"run-{k}-{i}"),
+                            *extra], check=True, stdout=subprocess.DEVNULL)
+            walls[i].append(time.perf_counter() - t0)
+    return walls
+
+
+def _ratio_line(what: str, walls: tuple[list[float], list[float]]) -> str:
+    plain, secured = walls
+    best, median = min(secured) / min(plain), statistics.median(secured) / statistics.median(plain)
+    return (f"{what}: classical CAN {min(plain) * 1e3:.1f} ms best, {statistics.median(plain) * 1e3:.1f} ms "
+            f"median; CAN FD + SecOC {min(secured) * 1e3:.1f} ms, {statistics.median(secured) * 1e3:.1f} ms; "
+            f"{best:.3f}x best, {median:.3f}x median (target <= 1.3x): {'ok' if best <= 1.3 else 'MISSED'}")
 
 
 def _faulty_runs(duration: float, repeat: int, rates: tuple[float, ...]) -> dict[float, tuple[float, dict]]:
@@ -238,14 +265,17 @@ def run(args: argparse.Namespace) -> int:
     print(f"SecOC, per frame in Python: protect {protect:.2f} us, verify {verify:.2f} us (AES-128-CMAC, "
           f"cryptography); per firmware tick (one verified, one protected): Python +{py_tick:.2f} us, "
           f"C firmware +{c_tick:.2f} us (its own AES and CMAC, through ctypes)")
+    rounds = max(int(args.repeat), 1)
     with tempfile.TemporaryDirectory(prefix="cartpole-bench-") as tmp:
         key = Path(tmp) / "secoc.key"
         key.write_text("000102030405060708090a0b0c0d0e0f\n")
         os.chmod(key, 0o600)
-        plain, secured = _run_ratio(args.duration, max(int(args.repeat), 1), str(key))
-    print(f"default scenario, {args.duration:g} s lockstep without files, loop wall time (best of {args.repeat}): "
-          f"classical CAN {plain * 1e3:.1f} ms, CAN FD + SecOC {secured * 1e3:.1f} ms, {secured / plain:.2f}x "
-          f"(target <= 1.3x): {'ok' if secured / plain <= 1.3 else 'MISSED'}")
+        loop = _run_ratio(args.duration, rounds, str(key))
+        whole = _process_ratio(rounds, str(key), Path(tmp))
+    print(_ratio_line(f"default scenario, {args.duration:g} s lockstep without files, loop wall time "
+                      f"({rounds} interleaved rounds)", loop))
+    print(_ratio_line(f"default `cartpole-hil run` (10 s, recording and logs), process wall time ({rounds} "
+                      f"alternating rounds)", whole))
     rates = (0.0, 2e-5, 1e-3, 0.02, 0.1)
     runs = _faulty_runs(args.duration, max(int(args.repeat), 1), rates)
     t0 = runs[0.0][0]
