@@ -36,6 +36,13 @@ def _qemu_pids() -> set[int]:
     return {int(p) for p in out.split()}
 
 
+def _parent(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1].split()[1])
+    except (FileNotFoundError, IndexError, ValueError):
+        return None
+
+
 def _alive(pid: int) -> bool:
     """Running, not a zombie waiting for its parent."""
     try:
@@ -226,7 +233,7 @@ def test_no_cross_compiler_is_one_error_line_naming_the_package(tmp_path, monkey
     assert not (tmp_path / "run" / "trace.csv").exists()
 
 
-def test_realtime_pil_faster_than_the_link_holds_is_refused_with_the_reason():
+def test_realtime_pil_faster_than_the_link_holds_is_refused_with_the_reason(monkeypatch):
     from hil.errors import ConfigError
     from hil.rig.scenario import PIL_REALTIME_MIN_PERIOD_S, load_scenario
 
@@ -241,7 +248,12 @@ def test_realtime_pil_faster_than_the_link_holds_is_refused_with_the_reason():
     load_scenario(None, ["controller.firmware=c", "run.mode=realtime"])  # the host firmwares keep 1 ms
     from hil.realtime.nodes import run_controller_node
 
-    with pytest.raises(ConfigError, match=r"'controller.firmware' \('qemu-m4-float'\): the controller node"):
+    # the controller node is always real time: the same refusal at the default 1 ms, before QEMU starts
+    def no_target(*args, **kwargs):
+        raise AssertionError("the target was started before the refusal")
+
+    monkeypatch.setattr("controller.pil.link.QemuFirmware", no_target)
+    with pytest.raises(ConfigError, match=r"'sensor.period_s' \(0.001\) is too fast for real-time processor"):
         run_controller_node(load_scenario(None, ["controller.firmware=qemu-m4-float"]), bus=None)
 
 
@@ -450,3 +462,54 @@ def test_realtime_pil_runs_the_target_on_its_systick(tmp_path):
     assert m["frames_received"] > 0.5 * p["ticks"] and m["firmware"]["frames_ok"] > 0.5 * p["ticks"]
     assert "target ticks / lost / without a new frame" in stdout
     assert (out / "trace.csv").exists() and not (_qemu_pids() - before)
+
+
+@pytest.mark.slow  # a plant node and a PIL controller node, two processes, 5 s in real time
+def test_the_controller_node_bridges_a_target_on_its_systick_to_the_bus(tmp_path):
+    """`cartpole-hil controller` with a qemu firmware: the target ticks on its SysTick and the node forwards
+    frames between the bus (udp_multicast, to a plant node in another process) and the target's slcan link.
+    The plant applies the target's commands (the loop is closed through a real driver and a second process),
+    the node's trace is what the bus showed, its metrics have the target's figures, QEMU is gone. Timing
+    figures are the bench's: here only what any machine gives, and the verdict only where the run kept time."""
+    import json
+
+    from conftest import skip_if_the_host_starved
+    from test_two_processes import _free_port, _multicast_works
+
+    port = _free_port()
+    if not _multicast_works(port):
+        pytest.skip("no IP multicast on this machine's loopback (udp_multicast cannot connect two processes)")
+    period, duration = 0.005, 5.0
+    common = ["--set", "bus.interface=udp_multicast", "--set", f"bus.port={port}", "--set", "run.wait_s=30",
+              "--set", f"sensor.period_s={period}", "--set", f"controller.period_s={period}",
+              "--set", f"run.duration_s={duration}", "--set", "run.spin_s=0", "--set", "run.idle_latency_us=-1",
+              "--set", "controller.firmware=qemu-m4-float", "--set", "expect.stabilized=true"]
+    plant = _cli("plant", *common, "--out", str(tmp_path / "plant"))
+    controller = _cli("controller", *common, "--out", str(tmp_path / "controller"))
+    ours: set[int] = set()  # the node's QEMU (other test files may run targets meanwhile)
+    deadline = time.monotonic() + 180
+    while controller.poll() is None and time.monotonic() < deadline:
+        ours |= {pid for pid in _qemu_pids() if _parent(pid) == controller.pid}
+        time.sleep(0.1)
+    out = {"plant": plant.communicate(timeout=180), "controller": controller.communicate(timeout=10)}
+    assert len(ours) == 1 and not any(_alive(pid) for pid in ours)
+    assert plant.returncode in (0, 1) and controller.returncode in (0, 1), out
+    m = {side: json.loads((tmp_path / side / "metrics.json").read_text()) for side in ("plant", "controller")}
+    c, p = m["controller"], m["plant"]
+    rt = c["pil_realtime"]
+    ticks = duration / period
+    # the target ran on its own clock for the run (and the node's wait for the first frame, and its stop)
+    assert 0.8 * ticks < rt["ticks"] + rt["ticks_lost"] < 1.6 * ticks, rt
+    assert c["target"]["board"] == "mps2-an386" and c["target"]["hardfault"] is None
+    # every EncoderAngle the node heard went to the target, and the target's frames reached the plant
+    assert rt["frames_to_target"] == c["frames_received"] > 0.5 * ticks
+    assert rt["frames_from_target"] > 0.5 * ticks and p["frames_received"] > 0.5 * ticks
+    assert c["firmware"]["frames_ok"] > 0.5 * ticks  # the target checked them itself (E2E on the target)
+    trace = np.genfromtxt(tmp_path / "controller" / "trace.csv", delimiter=",", names=True)
+    assert trace.size > 0.5 * ticks and np.isfinite(trace["phi_meas"]).all() and np.isnan(trace["phi_dot_hat"]).all()
+    assert (tmp_path / "controller" / "can.blf").exists()
+    # the verdict last: only it depends on the link and the loops keeping time
+    if plant.returncode != 0 or controller.returncode != 0:
+        skip_if_the_host_starved(m.values())
+    assert plant.returncode == 0 and controller.returncode == 0, out
+    assert p["stabilized"] and c["stabilized"]

@@ -12,7 +12,8 @@ import argparse
 import datetime as _dt
 from pathlib import Path
 
-from hil.cli.run import exit_code, header, junit_path, table, timing_rows, verdict, verdict_lines
+from hil.cli.run import (exit_code, fmt, header, junit_path, table, target_rows, timing_rows, verdict,
+                         verdict_lines)
 
 # The rig (the scenario, the run folder, the nodes) is imported in _run, not here, as in hil/cli/run.py: the
 # parser (--help, a usage error) needs none of it, and it pulls in numpy, python-can, cantools and FMPy.
@@ -60,7 +61,14 @@ def _run(args: argparse.Namespace, side: str) -> int:
             rows.append(("driver watchdog trips", str(m["watchdog_trips"])))
         else:
             rows.append(("SAFE entries", str(m["safe_entries"])))
-        print("\n".join(lines + table(rows + timing_rows(m)) + verdict_lines(outcomes)))
+        p = m.get("pil_realtime")
+        if p:  # a processor-in-the-loop target behind the node (docs/pil.md)
+            rows += [("target ticks / lost / without a new frame",
+                      f"{p['ticks']} / {p['ticks_lost']} / {p['ticks_without_new_frame']}"),
+                     ("late or lost", f"{fmt(p['late_or_lost_fraction'] and 100 * p['late_or_lost_fraction'], ' %')}"
+                                      f" of ticks (target <= 0.1 %)"),
+                     ("frames to / from the target", f"{p['frames_to_target']} / {p['frames_from_target']}")]
+        print("\n".join(lines + table(rows + timing_rows(m) + target_rows(m)) + verdict_lines(outcomes)))
     print(f"wrote {out}")
     return 130 if res.interrupted else exit_code(outcomes)
 

@@ -88,7 +88,7 @@ def exit_code(outcomes: list[Any]) -> int:
     return 1 if any(o.failed for o in outcomes) else 0
 
 
-def _fmt(v: Any, unit: str = "", digits: int = 4) -> str:
+def fmt(v: Any, unit: str = "", digits: int = 4) -> str:
     if v is None:
         return "never"
     if isinstance(v, bool):
@@ -157,13 +157,13 @@ def _run_realtime_pil(args: argparse.Namespace, scenario: Any, out: Path) -> int
         outcomes = verdict(scenario, m, args.junit, suite=f"run {scenario.source}")
     if not args.quiet:
         p = m["pil_realtime"]
-        rows = [("stabilized", _fmt(m["stabilized"])),
+        rows = [("stabilized", fmt(m["stabilized"])),
                 ("settling time x / phi (2%)",
-                 f"{_fmt(m['settling_time_x_s'], ' s')} / {_fmt(m['settling_time_phi_s'], ' s')}"),
+                 f"{fmt(m['settling_time_x_s'], ' s')} / {fmt(m['settling_time_phi_s'], ' s')}"),
                 ("EncoderAngle sent / ForceCommand received", f"{m['frames_sent']} / {m['frames_received']}"),
                 ("target ticks / lost / without a new frame",
                  f"{p['ticks']} / {p['ticks_lost']} / {p['ticks_without_new_frame']}"),
-                ("late or lost", f"{_fmt(p['late_or_lost_fraction'] and 100 * p['late_or_lost_fraction'], ' %')} "
+                ("late or lost", f"{fmt(p['late_or_lost_fraction'] and 100 * p['late_or_lost_fraction'], ' %')} "
                                  f"of ticks (target <= 0.1 %)")]
         tg = m["target"]
         head = (f"run {scenario.source}: law {scenario['controller.law']}, observer {scenario['controller.observer']}, "
@@ -181,7 +181,7 @@ def target_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
         return []
     rows = [("target", f"{tg['board']} ({tg['cpu']}, {tg['precision']} precision) in QEMU"),
             ("image text / data / bss", f"{tg['text_bytes']} / {tg['data_bytes']} / {tg['bss_bytes']} B"),
-            ("stack used at most", f"{_fmt(tg['stack_bytes_max'], ' B')} of {tg['stack_bytes']} B")]
+            ("stack used at most", f"{fmt(tg['stack_bytes_max'], ' B')} of {tg['stack_bytes']} B")]
     if tg["instructions_per_tick_max"] is not None:
         rows.append(("instructions per tick max / mean",
                      f"{tg['instructions_per_tick_max']} / {tg['instructions_per_tick_mean']:.0f} "
@@ -250,11 +250,11 @@ def summary(m: Mapping[str, Any], scenario: Any = None, outcomes: list[Any] | No
     if m.get("interrupted"):
         head.append(f"  interrupted at t = {m['sim_time_s']:.3f} s")
     rows = [
-        ("stabilized", _fmt(m["stabilized"])),
-        ("settling time x / phi (2%)", f"{_fmt(m['settling_time_x_s'], ' s')} / {_fmt(m['settling_time_phi_s'], ' s')}"),
-        ("overshoot x / undershoot phi", f"{_fmt(m['overshoot_x_m'], ' m')} / {_fmt(m['undershoot_phi_rad'], ' rad')}"),
-        ("final |phi|", _fmt(m["final_abs_phi_rad"], " rad")),
-        ("observer error rms / max", f"{_fmt(m['observer_rms_error'])} / {_fmt(m['observer_max_error'])} rad/s"),
+        ("stabilized", fmt(m["stabilized"])),
+        ("settling time x / phi (2%)", f"{fmt(m['settling_time_x_s'], ' s')} / {fmt(m['settling_time_phi_s'], ' s')}"),
+        ("overshoot x / undershoot phi", f"{fmt(m['overshoot_x_m'], ' m')} / {fmt(m['undershoot_phi_rad'], ' rad')}"),
+        ("final |phi|", fmt(m["final_abs_phi_rad"], " rad")),
+        ("observer error rms / max", f"{fmt(m['observer_rms_error'])} / {fmt(m['observer_max_error'])} rad/s"),
         ("frames sent / delivered", f"{m['frames_sent']} / {m['frames_delivered']}"),
         ("frames dropped / rejected", f"{m['frames_dropped']} / {m['frames_rejected']}"),
         ("firmware CRC / counter errors, timeouts",
@@ -262,9 +262,9 @@ def summary(m: Mapping[str, Any], scenario: Any = None, outcomes: list[Any] | No
          f"   (driver watchdog trips {m['watchdog_trips']})"),
         ("firmware state at the end", _firmware_state(m["firmware"])),
         ("bus load", f"{100 * m['bus_load']:.1f} %"),
-        ("latency mean / max", f"{_fmt(m['latency_mean_s'] and m['latency_mean_s'] * 1e6, ' us')} / "
-                               f"{_fmt(m['latency_max_s'] and m['latency_max_s'] * 1e6, ' us')}"),
-        ("real-time factor", f"{_fmt(m['real_time_factor'], 'x', 3)} ({_fmt(m['wall_time_s'], ' s', 3)} wall)"),
+        ("latency mean / max", f"{fmt(m['latency_mean_s'] and m['latency_mean_s'] * 1e6, ' us')} / "
+                               f"{fmt(m['latency_max_s'] and m['latency_max_s'] * 1e6, ' us')}"),
+        ("real-time factor", f"{fmt(m['real_time_factor'], 'x', 3)} ({fmt(m['wall_time_s'], ' s', 3)} wall)"),
     ] + timing_rows(m) + target_rows(m)
     tail = verdict_lines(outcomes) if outcomes is not None else []
     return "\n".join(head + table(rows) + tail)

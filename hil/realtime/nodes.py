@@ -29,7 +29,7 @@ import numpy as np
 
 from bus.canbus import NO_BITRATE_INTERFACES, default_channel, open_bus, recv_until, rx_time
 from bus.channel import data_frame
-from bus.codec import FrameLayout, usable
+from bus.codec import EncoderRx, ForceRx, FrameLayout, StatusRx, usable
 from bus.restbus import RestbusSender, plan_metrics
 from bus.secoc import FreshnessStore
 from controller.firmware import STATE_RUN
@@ -456,11 +456,8 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
     HilError
         No valid EncoderAngle frame within ``run.wait_s``.
     """
-    if sc["controller.firmware"].startswith("qemu-"):  # a PIL target ticks in lockstep or on its own clock
-        raise ConfigError(f"scenario key 'controller.firmware' ({sc['controller.firmware']!r}): the controller "
-                          f"node ticks the firmware on the host's clock, a processor-in-the-loop target ticks in "
-                          f"lockstep or on its own SysTick: use cartpole-hil run (run.mode = realtime for the "
-                          f"latter; docs/pil.md)")
+    if sc["controller.firmware"].startswith("qemu-"):  # the target ticks on its own SysTick: a bridge to it
+        return _run_pil_controller_node(sc, bus, out_dir=out_dir, stop=stop)
     layout = FrameLayout.load(codec_config(sc))
     enc_id = layout.encoder_id
     _rig_ids_only(sc, bus)  # the plant node sends the restbus; here only its check and the filter
@@ -499,6 +496,143 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
     })
     if fw.secoc_status() is not None:
         m["secoc"] = {"controller": fw.secoc_status()}
+    m.update(_timing(node, wall, report))
+    files = node.finish(m, arrays)
+    return NodeResult("controller", m, arrays, {}, node.out_dir, files, interrupted)
+
+
+class _PilBridge:
+    """The controller node with a processor-in-the-loop target (docs/pil.md, "Real time"): the firmware ticks on
+    the target's SysTick at ``controller.period_s`` and the node is its CAN transceiver, forwarding each
+    EncoderAngle frame from the bus to the target's slcan link as it arrives (this thread) and each frame the
+    target sends to the bus (a thread of its own, blocked in the link's driver). The trace is what the bus
+    shows of the controller: a row per ForceCommand, with the measured angle and cart position of the last
+    EncoderAngle forwarded, the commanded force and the state of the last ControllerStatus; the target's
+    estimates do not leave it (NaN)."""
+
+    def __init__(self, node: _Node, fw: Any, layout: FrameLayout) -> None:
+        sc = node.sc
+        self.node, self.fw, self.link = node, fw, fw.bus
+        self.enc_id, self.force_id, self.status_id = layout.encoder_id, layout.force_id, layout.status_id
+        self.enc, self.force, self.status = EncoderRx(layout), ForceRx(layout), StatusRx(layout)
+        self.end, self.wait_s = sc["run.duration_s"] + 1e-12, sc["run.wait_s"]
+        self.started: float | None = None  # node time of the first valid EncoderAngle frame
+        self.to_target = self.from_target = 0
+        self.lock = threading.Lock()  # the node's bus, its log and the rows are shared by the two threads
+        self.failure: BaseException | None = None
+        self.quit = threading.Event()
+
+    def run(self) -> bool:
+        """Forward until ``run.duration_s`` after the first valid EncoderAngle (or a stop, or Ctrl-C: True)."""
+        node = self.node
+        back = threading.Thread(target=self._from_target, name="pil-bridge-from-target", daemon=True)
+        back.start()
+        try:
+            while not self.quit.is_set():
+                if node.stopped():
+                    return True
+                t = time.perf_counter() - node.perf0
+                if self.started is None and t > self.wait_s:
+                    node.give_up("EncoderAngle frame")
+                if self.started is not None and t - self.started > self.end:
+                    return False
+                msg = node.bus.recv(0.05)
+                if msg is None or msg.arbitration_id != self.enc_id:
+                    continue
+                with self.lock:
+                    if not node.received_frame(msg):
+                        continue
+                    node.received += 1
+                    self.link.send(can.Message(arbitration_id=self.enc_id, data=bytes(msg.data),
+                                               is_extended_id=False))
+                    self.to_target += 1
+                    now = time.time()
+                    node.lateness.append(now - msg.timestamp)  # the frame's time on this node, to the link
+                    if usable(self.enc.unpack(bytes(msg.data))) and self.started is None:
+                        self.started = msg.timestamp - node.epoch0
+            raise self.failure if self.failure is not None else HilError("PIL bridge stopped")
+        finally:
+            self.quit.set()
+            back.join(timeout=2.0)
+
+    def _from_target(self) -> None:
+        node = self.node
+        try:
+            while not self.quit.is_set():
+                msg = self.link.recv(0.05)
+                if msg is None or msg.arbitration_id not in (self.force_id, self.status_id):
+                    continue  # the lockstep protocol's frames do not reach the bus
+                data = bytes(msg.data)
+                with self.lock:
+                    node.send(msg.arbitration_id, data)
+                    self.from_target += 1
+                    if msg.arbitration_id == self.status_id:
+                        self.status.unpack(data)
+                        continue
+                    if self.started is None or not usable(self.force.unpack(data)):
+                        continue
+                    t = time.time() - node.epoch0 - self.started
+                    node.rows.append((t, NAN, NAN, NAN, NAN, self.enc.phi, NAN, self.force.force, NAN, self.enc.x,
+                                      NAN, NAN, self.status.state, node.sent, node.received, 0, 0))
+        except BaseException as exc:  # noqa: BLE001 - a dead link ends the run in the main thread, named there
+            self.failure = exc
+            self.quit.set()
+
+
+def _run_pil_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None,
+                             stop: threading.Event | None) -> NodeResult:
+    """:func:`run_controller_node` with a ``qemu-*`` firmware: the target on its own SysTick (QEMU without
+    -icount), bridged to the bus by :class:`_PilBridge`; metrics.json has ``target`` and ``pil_realtime`` as a
+    real-time PIL `run` has."""
+    sc = sc.with_overrides({"run.mode": "realtime"})  # refuses the periods the link cannot carry, by name
+    layout = FrameLayout.load(codec_config(sc))
+    _rig_ids_only(sc, bus)
+    node = _Node("controller", sc, bus, out_dir, stop, {layout.force_id, layout.status_id})
+    fw = make_firmware(sc, lambda: 0.0)
+    wall0 = time.perf_counter()
+    bridge: _PilBridge | None = None
+    report: dict[str, Any] = {}
+    try:
+        fw.start_realtime(sc["controller.period_s"], sc["controller.phase"])
+        try:
+            with rt.realtime_section(node.cpu, sc["run.rt_priority"], sc["run.idle_latency_us"]) as report:
+                node.start_clock()
+                bridge = _PilBridge(node, fw, layout)
+                interrupted = bridge.run()
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            overflows = node.close_log()
+        ticks, lost = fw.stop_realtime()
+        counters = fw.counters()
+        target = fw.target_metrics()
+        drain = fw.rt_drain_s
+    finally:
+        fw.close()
+    started = bridge.started if bridge is not None else None
+    wall = time.perf_counter() - wall0
+    arrays = _arrays(node.rows)
+    m = _response_metrics(arrays["t"], arrays["x_meas"], arrays["phi_meas"], interrupted)
+    m["stabilized"] = m["stabilized"] and measured_throughout(arrays["t"], arrays["state"])
+    stale = counters["e2e_status"]["nonewdata"] if counters["e2e_status"] else None
+    m.update({
+        "side": "controller",
+        "wait_s": started,
+        "started_unix_s": None if started is None else node.epoch0 + started,
+        "frames_sent": node.sent,
+        "frames_received": node.received,
+        "frames_rejected": counters["frames_rejected"],
+        "safe_entries": counters["timeouts"],
+        "log_overflows": overflows,
+        "firmware": counters,
+        "target": target,
+        "pil_realtime": {
+            "period_s": sc["controller.period_s"], "ticks": ticks, "ticks_lost": lost,
+            "ticks_without_new_frame": stale, "frames_to_target": bridge.to_target if bridge else 0,
+            "frames_from_target": bridge.from_target if bridge else 0,
+            "stop_answer_s": drain,  # over a round trip: frames still queued on the link at the end
+            "late_or_lost_fraction": ((lost + (stale or 0)) / (ticks + lost)) if ticks + lost else None},
+    })
     m.update(_timing(node, wall, report))
     files = node.finish(m, arrays)
     return NodeResult("controller", m, arrays, {}, node.out_dir, files, interrupted)

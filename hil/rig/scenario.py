@@ -267,7 +267,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "firmware implementation: python (controller/firmware.py), c (controller/c/, the same "
                         "bits in double precision), c-float (the C firmware in single precision), qemu-m4 / "
                         "qemu-m4-float (the C firmware as Cortex-M4F machine code in QEMU's mps2-an386, over "
-                        "SLCAN: processor-in-the-loop, lockstep only; docs/pil.md)"),
+                        "SLCAN: processor-in-the-loop, in lockstep, or on its own SysTick with run.mode = realtime and in "
+                        "the controller node; docs/pil.md)"),
         "sil_compare": Key(True, bool, None, "",
                            "qemu-m4 / qemu-m4-float only: also run the scenario on the host build of the same C "
                            "firmware (c / c-float) and write where the traces differ to metrics.json "
