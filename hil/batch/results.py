@@ -79,10 +79,10 @@ class Results:
 
     def add(self, row: Mapping[str, Any]) -> None:
         row = {name: row.get(name) for name in self.schema.names}
-        self.rows.append(row)
         self._file.write(_csv_line(pa.Table.from_pylist([row], schema=self.schema)))
         self._file.flush()
         os.fsync(self._file.fileno())
+        self.rows.append(row)  # after its CSV line: results.parquet never holds a row results.csv lacks
         if time.monotonic() - self._last_parquet > PARQUET_EVERY_S:
             self.write_parquet()
 
@@ -97,6 +97,8 @@ class Results:
 
     def __exit__(self, *exc: Any) -> None:
         self._file.close()
+        if exc[0] is not None:  # interrupted (Ctrl-C can land between a row's CSV line and its entry in rows):
+            self.rows = read_results(self.csv_path, self.schema).to_pylist()  # results.csv is the record
         self.write_parquet()
         if exc[0] is None:  # complete: the CSV in run order too (same spec, same table but for the times)
             tmp = self.csv_path.with_suffix(".csv.tmp")
