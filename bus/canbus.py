@@ -8,6 +8,7 @@ from typing import Any
 
 import can
 
+from bus import udpfilter
 from bus.channel import NODES, Delivery
 from bus.errors import BusError
 from bus.timing import fd_frame_time_s, frame_bits
@@ -33,6 +34,16 @@ def default_channel(interface: str) -> str:
 def known_interfaces() -> list[str]:
     """Interface names python-can accepts (``virtual``, ``socketcan``, ``pcan``, ``kvaser``, ``slcan``, ...)."""
     return sorted(can.interfaces.VALID_INTERFACES)
+
+
+def set_acceptance_filters(bus: can.BusABC, filters: list[dict[str, Any]]) -> bool:
+    """``bus.set_filters(filters)``, and on python-can's ``udp_multicast`` the same ID filter in the kernel
+    (:mod:`bus.udpfilter`), as SocketCAN and a CAN controller filter before the frame reaches the process.
+    Returns whether a kernel filter was attached there (SocketCAN's own is python-can's ``set_filters``)."""
+    bus.set_filters(filters)
+    if type(bus).__name__ != "UdpMulticastBus":
+        return False
+    return udpfilter.attach(bus, filters)
 
 
 def open_bus(interface: str, channel: str, bitrate: int | None = None, **kwargs: Any) -> can.BusABC:

@@ -27,7 +27,8 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from bus.canbus import NO_BITRATE_INTERFACES, default_channel, open_bus, recv_until, rx_time
+from bus.canbus import (NO_BITRATE_INTERFACES, default_channel, open_bus, recv_until, rx_time,
+                        set_acceptance_filters)
 from bus.channel import data_frame
 from bus.codec import EncoderRx, ForceRx, FrameLayout, StatusRx, usable
 from bus.restbus import RestbusSender, plan_metrics
@@ -234,7 +235,7 @@ def _rig_ids_only(sc: Scenario, bus: can.BusABC) -> Any:
     if plan is None:
         return None
     channel_config(sc, plan)  # an overloaded bus is refused here
-    bus.set_filters(rig_acceptance_filters(sc))
+    set_acceptance_filters(bus, rig_acceptance_filters(sc))  # on udp_multicast in the kernel as well
     return plan
 
 

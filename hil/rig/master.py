@@ -501,11 +501,12 @@ def _realtime_link(sc: Scenario) -> Any:
 def _restbus_sender(sc: Scenario, plan: Any, link: Any) -> Any:
     """The restbus of a run on a real bus: a process of its own off the loop's CPU; the plant's bus, whose
     frames wake the loop, then takes the rig's IDs only (an acceptance filter, as a plant's controller has)."""
+    from bus.canbus import set_acceptance_filters
     from hil.realtime.nodes import restbus_sender
     from hil.rig.wiring import rig_acceptance_filters
 
     link.log_foreign = frozenset(m.frame_id for m in plan.messages)  # in the CAN log, as the controller receives them
-    link.bus("plant").set_filters(rig_acceptance_filters(sc))
+    set_acceptance_filters(link.bus("plant"), rig_acceptance_filters(sc))  # on udp_multicast in the kernel too
     return restbus_sender(sc, plan, rt.pick_cpu(sc["run.cpu"]), t_end=sc["run.duration_s"])
 
 
