@@ -25,6 +25,8 @@ from typing import Any
 
 #: Linux's SO_ATTACH_FILTER (asm-generic/socket.h), not in Python's socket module.
 SO_ATTACH_FILTER = 26
+#: The kernel's longest classic BPF program (BPF_MAXINSNS, linux/bpf_common.h).
+BPF_MAXINSNS = 4096
 #: The UDP header before the payload in the buffer a UDP socket's filter sees (the kernel runs the filter with
 #: the buffer at the transport header).
 UDP_HEADER = 8
@@ -63,7 +65,7 @@ class _Program:
             n = 4 if len(data) - i >= 4 else 2 if len(data) - i >= 2 else 1
             load = {4: _LD_W_ABS, 2: _LD_H_ABS, 1: _LD_B_ABS}[n]
             self.op(load, UDP_HEADER + at + i)
-            self.op(_JEQ_K, int.from_bytes(data[i:i + n], "big"), 0, "accept")
+            self.op(_JEQ_K, int.from_bytes(data[i:i + n], "big"), 0, "pass")
             i += n
 
     def assemble(self) -> bytes:
@@ -81,8 +83,13 @@ class _Program:
 
 def program(filters: Iterable[Mapping[str, Any]]) -> bytes:
     """The socket filter (``struct sock_filter`` instructions) that passes python-can datagrams whose CAN ID
-    one of ``filters`` (python-can's ``can_id`` / ``can_mask``) accepts, and datagrams it cannot read."""
+    one of ``filters`` (python-can's ``can_id`` / ``can_mask``) accepts, and datagrams it cannot read.
+
+    Every conditional jump is short (BPF's are 8 bits): the shape checks jump to a ``pass`` just after them,
+    and each filter is tested by four instructions that end in its own ``accept``."""
     rules = [(int(f["can_id"]) & int(f["can_mask"]), int(f["can_mask"])) for f in filters]
+    if 40 + 4 * len(rules) > BPF_MAXINSNS:
+        raise ValueError(f"{len(rules)} acceptance filters do not fit in a socket filter")
     p = _Program()
     p.expect(0, bytes((_MAP_11,)) + _TIMESTAMP_KEY + bytes((_FLOAT64,)))
     p.expect(1 + len(_TIMESTAMP_KEY) + 9, _ID_KEY)
@@ -96,17 +103,19 @@ def program(filters: Iterable[Mapping[str, Any]]) -> bytes:
     p.op(_LD_H_ABS, UDP_HEADER + _ID_AT + 1)
     p.op(_JA, "check")
     p.label("not16")
-    p.op(_JEQ_K, _UINT32, 0, "accept")
+    p.op(_JEQ_K, _UINT32, 0, "pass")
     p.op(_LD_W_ABS, UDP_HEADER + _ID_AT + 1)
+    p.op(_JA, "check")
+    p.label("pass")  # not a datagram this program can read: python-can's filter decides
+    p.op(_RET_K, _ACCEPT)
     p.label("check")
     p.op(_TAX)
     for value, mask in rules:
         p.op(_TXA)
         p.op(_AND_K, mask)
-        p.op(_JEQ_K, value, "accept", 0)
+        p.op(_JEQ_K, value, 0, 1)
+        p.op(_RET_K, _ACCEPT)
     p.op(_RET_K, _DROP)
-    p.label("accept")
-    p.op(_RET_K, _ACCEPT)
     return p.assemble()
 
 
@@ -121,7 +130,10 @@ def attach(bus: Any, filters: Iterable[Mapping[str, Any]]) -> bool:
         fd = bus.fileno()
     except (AttributeError, NotImplementedError, OSError):
         return False
-    code = program(filters)
+    try:
+        code = program(filters)
+    except ValueError:  # too many filters for one program: python-can's filter alone
+        return False
     buf = ctypes.create_string_buffer(code, len(code))
     prog = _SockFprog(len(code) // 8, ctypes.addressof(buf))
     sock = socket.socket(fileno=socket.dup(fd))  # the same socket: a filter belongs to it, not to the fd

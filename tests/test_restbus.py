@@ -237,12 +237,18 @@ def test_realtime_restbus_over_udp_multicast_read_back_by_another_process(tmp_pa
              "--set", "expect.stabilized=false", "--set", "expect.settling_time_phi_max_s=-1",  # 2 s: not settled
              "--quiet", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    code = ("import can, collections, json, sys; c = collections.Counter(m.arbitration_id for m in "
-            "can.BLFReader(sys.argv[1]) if not m.is_error_frame); print(json.dumps(c))")
+    code = ("import can, collections, json, sys; f = [m for m in can.BLFReader(sys.argv[1]) if not m.is_error_frame]; "
+            "print(json.dumps([collections.Counter(m.arbitration_id for m in f), [m.timestamp for m in f], "
+            "sorted({m.arbitration_id for m in f if not m.is_rx})]))")
     read = subprocess.run([sys.executable, "-c", code, str(out / "can.blf")], capture_output=True, text=True,
                           timeout=60)
-    counts = {int(k): v for k, v in __import__("json").loads(read.stdout).items()}
+    counts, times, sent = __import__("json").loads(read.stdout)
+    counts = {int(k): v for k, v in counts.items()}
     plan = load_plan(FORD, nodes=["ABS_ESC", "PSCM"], exclude=["TorqueDataEngFlags"], fd_as_classic=True)
+    # the writer process logged the restbus from its own socket, in time order with the rig's frames; the
+    # controller sent only its own (ForceCommand, ControllerStatus): the restbus frames are received ones
+    assert times == sorted(times)
+    assert sent == [0x110, 0x200]  # bus/cartpole.dbc: ForceCommand, ControllerStatus
     for m in plan.messages:
         expected = 2.0 / m.period_s
         assert counts.get(m.frame_id, 0) >= min(1, int(expected)) and counts.get(m.frame_id, 0) <= expected + 2, \
@@ -251,3 +257,5 @@ def test_realtime_restbus_over_udp_multicast_read_back_by_another_process(tmp_pa
     assert sum(counts[m.frame_id] for m in fast) >= 0.8 * sum(2.0 / m.period_s for m in fast)
     metrics = __import__("json").loads((out / "metrics.json").read_text())
     assert metrics["restbus"]["messages"] == len(plan.messages) and metrics["restbus"]["frames_sent"] > 0
+    assert metrics["realtime_setup"]["writer"]["logs_from_its_own_bus"] == {"interface": "udp_multicast",
+                                                                            "ids": len(plan.messages)}

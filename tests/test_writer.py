@@ -227,3 +227,45 @@ def test_steal_time_is_read_per_cpu_from_proc_stat(tmp_path: Path) -> None:
         pass
     if os.path.exists("/proc/stat"):  # the loop's report: the steal time over the section, never negative
         assert report["cpu_steal_s"] >= 0.0
+
+
+def test_the_writer_logs_other_senders_from_its_own_bus_in_time_order(tmp_path: Path) -> None:
+    """With ``listen`` (a restbus on udp_multicast) the writer process opens the bus itself and logs the IDs it
+    was given, received, beside the loop's frames from the pipe, all in time order; other IDs and frames from
+    before the log's origin are not logged."""
+    from test_two_processes import _free_port, _multicast_works
+
+    from bus.canbus import UDP_MULTICAST_GROUP
+
+    port = _free_port()
+    if not _multicast_works(port):
+        pytest.skip("no IP multicast on this machine's loopback")
+    listen = {"interface": "udp_multicast", "channel": UDP_MULTICAST_GROUP, "bitrate": None,
+              "options": {"port": port}, "filters": [{"can_id": 0x80, "can_mask": 0x7FF, "extended": False},
+                                                     {"can_id": 0x18FF50E5, "can_mask": 0x1FFFFFFF,
+                                                      "extended": True}]}
+    w = LogWriterProcess(tmp_path / "can.blf", listen=listen)
+    assert w.setup["logs_from_its_own_bus"] == {"interface": "udp_multicast", "ids": 2}
+    with can.Bus(interface="udp_multicast", channel=UDP_MULTICAST_GROUP, port=port) as vehicle:
+        vehicle.send(can.Message(timestamp=time.time(), arbitration_id=0x80, data=b"\x00", is_extended_id=False))
+        time.sleep(0.1)  # received before the origin: not in the log
+        origin = time.time()
+        w.start(origin, shift=False)
+        for k in range(100):
+            now = time.time()
+            w.on_message_received(data_frame(0x100, bytes([k]), now, is_rx=True))  # the loop's own frames
+            vehicle.send(can.Message(timestamp=now, arbitration_id=0x80, data=bytes([k]), is_extended_id=False))
+            vehicle.send(can.Message(timestamp=now, arbitration_id=0x18FF50E5, data=bytes([k]), is_extended_id=True))
+            vehicle.send(can.Message(timestamp=now, arbitration_id=0x90, data=bytes([k]), is_extended_id=False))
+            time.sleep(2e-3)
+        time.sleep(0.1)
+    w.stop()
+    got = list(can.BLFReader(str(tmp_path / "can.blf")))
+    by_id: dict[int, list[int]] = {}
+    for m in got:
+        by_id.setdefault(m.arbitration_id, []).append(m.data[0])
+    assert sorted(by_id) == [0x80, 0x100, 0x18FF50E5]  # 0x90 not asked for
+    assert by_id[0x80] == by_id[0x100] == by_id[0x18FF50E5] == list(range(100))  # from the origin on, each once
+    times = [m.timestamp for m in got]
+    assert times == sorted(times) and times[0] >= origin - 1e-3
+    assert all(m.is_rx for m in got) and w.written == 300

@@ -223,11 +223,12 @@ def open_can_log(sc: Scenario, out_dir: Path) -> Any:
 
 
 def open_realtime_writer(sc: Scenario, out_dir: Path, *, record: bool, cpus: set[int] | None = None,
-                         node: str = "controller") -> LogWriterProcess | None:
+                         node: str = "controller", listen: dict[str, Any] | None = None) -> LogWriterProcess | None:
     """The writer process of a real-time run (hil.realtime.writer) on ``cpus``: the CAN log (with ``record``
     and a log format), trace.csv (``record.trace``) and recording.rrd (with ``record`` and ``record.rerun``),
     streamed from the loop, each file created here first; every stream spooled for the metrics. None when the
-    run writes none of them."""
+    run writes none of them. ``listen``: a bus the writer opens itself to log other senders' frames (a
+    restbus's; hil.realtime.writer's ``_Listener``)."""
     out_dir = Path(out_dir)
     fmt = sc["bus.log_format"]
     log = out_dir / f"can.{fmt}" if record and fmt != "none" else None
@@ -241,7 +242,8 @@ def open_realtime_writer(sc: Scenario, out_dir: Path, *, record: bool, cpus: set
     period = sc["controller.period_s"] if node == "controller" else sc["sensor.period_s"]
     recording = None if rrd is None else {"path": str(rrd), "pole_length": sc["plant.l"],
                                           "recording_name": out_dir.name, "period_s": period}
-    return LogWriterProcess(log, node=node, cpus=cpus, trace=trace, recording=recording, spool=True)
+    return LogWriterProcess(log, node=node, cpus=cpus, trace=trace, recording=recording, spool=True,
+                            listen=listen if log is not None else None)
 
 
 def response_metrics(t: np.ndarray, x: np.ndarray, phi: np.ndarray, interrupted: bool) -> dict[str, Any]:

@@ -40,6 +40,7 @@ pickle.
 """
 from __future__ import annotations
 
+import bisect
 import fcntl
 import json
 import os
@@ -63,6 +64,7 @@ can = pycan.import_can()
 
 import numpy as np  # noqa: E402  (after python-can, above)
 
+from bus.canbus import open_bus, rx_time, set_acceptance_filters  # noqa: E402
 from bus.canlog import CanLogWriter  # noqa: E402
 from bus.errors import BusError  # noqa: E402
 from hil.errors import OutputError  # noqa: E402
@@ -130,7 +132,7 @@ class LogWriterProcess:
     def __init__(self, path: str | Path | None, *, node: str = "controller", cpus: set[int] | None = None,
                  period_s: float = 0.01, pipe_bytes: int = PIPE_BYTES, ready_timeout_s: float = 60.0,
                  trace: str | Path | None = None, recording: dict[str, Any] | None = None,
-                 spool: bool = False) -> None:
+                 spool: bool = False, listen: dict[str, Any] | None = None) -> None:
         self.path = None if path is None else Path(path)
         self.node = node
         self.overflows = 0
@@ -138,11 +140,14 @@ class LogWriterProcess:
         self.written = 0
         self.result: dict[str, Any] = {}
         self.setup: dict[str, Any] = {"process": True}
+        if listen is not None and path is not None:  # it logs other senders' frames from a bus of its own
+            self.setup["logs_from_its_own_bus"] = {"interface": listen["interface"], "ids": len(listen["filters"])}
         self._pending = bytearray()
         self._pending_rows = 0
         self.spool = tempfile.mkdtemp(prefix="cartpole-hil-spool-") if spool else None
         config = {"can_log": None if path is None else str(path), "node": node, "period_s": float(period_s),
-                  "trace": None if trace is None else str(trace), "recording": recording, "spool": self.spool}
+                  "trace": None if trace is None else str(trace), "recording": recording, "spool": self.spool,
+                  "listen": listen}
         self._offset = 0.0
         self._stopped = False
         self._broken = False
@@ -327,7 +332,7 @@ class LogWriterProcess:
         self._stopped = True
         if self._proc.poll() is None:
             self._proc.kill()
-        self._proc.communicate()
+        _, self._stderr = self._proc.communicate()  # (closes the pipes: _stderr_tail reads what it kept)
         try:
             os.close(self._fd)
         except OSError:
@@ -335,7 +340,9 @@ class LogWriterProcess:
         self.remove_spool()
 
     def _stderr_tail(self) -> str:
-        err = self._proc.stderr.read() if self._proc.stderr is not None else b""
+        err = getattr(self, "_stderr", None)
+        if err is None:
+            err = self._proc.stderr.read() if self._proc.stderr is not None else b""
         tail = err.decode(errors="replace").strip().splitlines()
         return tail[-1] if tail else ""
 
@@ -572,6 +579,40 @@ class _Failed(Exception):
         self.exc, self.path = exc, path
 
 
+class _Listener:
+    """The other senders' frames of a real-time run (a restbus), logged by this process from a bus of its own
+    (``listen``: python-can's ``interface``, ``channel``, ``bitrate``, ``options`` and the ``filters`` that pass
+    those IDs only, in the kernel on udp_multicast and SocketCAN), so that the loop never receives them. The
+    loop's frames and these are written in time order: each is held until ``HOLD_S`` after its time (a frame
+    the loop hands over later than that is written as it comes)."""
+
+    HOLD_S = 0.05
+
+    def __init__(self, listen: dict[str, Any]) -> None:
+        self.bus = open_bus(listen["interface"], listen["channel"], listen.get("bitrate"),
+                            **listen.get("options", {}))
+        set_acceptance_filters(self.bus, listen["filters"])
+        self.origin: float | None = None
+        self.pending: list[Any] = []
+
+    def write_due(self, log: CanLogWriter, final: bool) -> None:
+        while (msg := self.bus.recv(0)) is not None:
+            msg.timestamp = rx_time(msg)
+            if self.origin is not None and msg.timestamp >= self.origin and not msg.is_error_frame:
+                self.pending.append(msg)
+        if not self.pending:
+            return
+        self.pending.sort(key=lambda m: m.timestamp)
+        due = len(self.pending) if final else bisect.bisect_right(
+            self.pending, time.time() - self.HOLD_S, key=lambda m: m.timestamp)
+        if due:
+            log.write_many(self.pending[:due])
+            del self.pending[:due]
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
 def _child(config: dict[str, Any]) -> int:
     """The writer process: the files open, ``ready`` said, then the pipe (stdin) read until its end."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
@@ -591,6 +632,15 @@ def _child(config: dict[str, Any]) -> int:
             log.stop()
         _say({"error": _error(exc, config.get("trace") or (config.get("recording") or {}).get("path"))})
         return 1
+    listener = None
+    if log is not None and config.get("listen"):
+        try:
+            listener = _Listener(config["listen"])
+        except (OSError, BusError, can.CanError) as exc:
+            log.stop()
+            outputs.close()
+            _say({"error": _error(exc, path)})
+            return 1
     _say({"ready": True})
     error: dict[str, Any] | None = None
 
@@ -599,6 +649,10 @@ def _child(config: dict[str, Any]) -> int:
             return
         if origin:
             log.set_origin(msg)
+            if listener is not None:
+                listener.origin = msg
+        elif listener is not None:
+            listener.pending.append(msg)  # in time order with the bus's own frames (below)
         else:
             log.write(msg)
 
@@ -617,6 +671,11 @@ def _child(config: dict[str, Any]) -> int:
             except Exception as exc:  # a full disk: kept for the end, the rest of the pipe is read and dropped
                 error = _error(exc, path)
                 buf.clear()
+        if error is None and listener is not None:
+            try:
+                listener.write_due(log, final=chunk == b"")
+            except Exception as exc:
+                error = _error(exc, path)
         if error is None and (chunk == b"" or time.monotonic() >= next_chunk):
             next_chunk = time.monotonic() + CHUNK_S
             try:
@@ -627,6 +686,8 @@ def _child(config: dict[str, Any]) -> int:
             break
         if chunk is None:
             time.sleep(period_s)
+    if listener is not None:
+        listener.close()
     for close, named in ((outputs.close if error is None else None, None), (log.stop if log else None, path)):
         if close is None:
             continue

@@ -161,10 +161,13 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
                 out_dir.mkdir(parents=True, exist_ok=True)
                 scenario.save(out_dir / "scenario.toml", header=toml_header(rig.provenance))
                 if realtime:  # every file written by a writer process, streamed off the loop (hil.realtime.writer)
-                    log = outputs.open_realtime_writer(scenario, out_dir, record=record,
+                    listen = _restbus_listen(scenario, rig.restbus) if rig.restbus_sender is not None else None
+                    log = outputs.open_realtime_writer(scenario, out_dir, record=record, listen=listen,
                                                        cpus=rt.writer_cpus(rt.pick_cpu(scenario["run.cpu"])))
                     if log is not None and log.path is not None:
                         rig.link.attach_log(log, batch=REALTIME_LOG_BATCH)
+                        if listen is not None:  # the writer logs the restbus: the loop's buses need not see it
+                            _rig_frames_only(scenario, rig.link)
                 elif record:
                     log = outputs.open_can_log(scenario, out_dir)
                     if log is not None:
@@ -508,6 +511,34 @@ def _restbus_sender(sc: Scenario, plan: Any, link: Any) -> Any:
     link.log_foreign = frozenset(m.frame_id for m in plan.messages)  # in the CAN log, as the controller receives them
     set_acceptance_filters(link.bus("plant"), rig_acceptance_filters(sc))  # on udp_multicast in the kernel too
     return restbus_sender(sc, plan, rt.pick_cpu(sc["run.cpu"]), t_end=sc["run.duration_s"])
+
+
+#: Interfaces where the writer process can open the bus beside the loop's own sockets (python-can's drivers of
+#: most adapters open a channel once per process or machine).
+_LISTEN_INTERFACES = frozenset({"udp_multicast", "socketcan"})
+
+
+def _restbus_listen(sc: Scenario, plan: Any) -> dict[str, Any] | None:
+    """The bus the writer process opens to log the restbus's frames itself (the restbus IDs only), where the
+    interface allows a second socket; None elsewhere, where the controller's bus receives them for the log."""
+    if sc["bus.interface"] not in _LISTEN_INTERFACES:
+        return None
+    from hil.realtime.nodes import bus_args
+
+    interface, channel, bitrate, options = bus_args(sc)
+    filters = [{"can_id": m.frame_id, "can_mask": 0x1FFFFFFF if m.extended else 0x7FF, "extended": m.extended}
+               for m in plan.messages]
+    return {"interface": interface, "channel": channel, "bitrate": bitrate, "options": options,
+            "filters": filters}
+
+
+def _rig_frames_only(sc: Scenario, link: Any) -> None:
+    """Both of the loop's buses take the rig's frames only (the writer process logs the restbus)."""
+    from bus.canbus import set_acceptance_filters
+    from hil.rig.wiring import rig_acceptance_filters
+
+    link.log_foreign = frozenset()
+    set_acceptance_filters(link.bus("controller"), rig_acceptance_filters(sc))
 
 
 @contextlib.contextmanager
