@@ -85,6 +85,11 @@ def test_split_nodes_wait_for_each_other_and_stabilise(fmu_path, tmp_path, fine_
         assert m["side"] == side and m["stabilized"] == {"plant": p, "controller": c}[side].metrics["stabilized"]
         trace = read_trace(tmp_path / side / "trace.csv")
         assert trace["t"].size == m["ticks"] > 2900
+        # the loop's health as `run` reports it: paced by the same Pacer, its stalls the runs of late ticks
+        h = m["realtime_health"]
+        assert 0.0 < h["busy_fraction"] < 0.9  # spin 0: the loop sleeps to each tick, in the driver
+        assert h["stall_clusters"] <= m["deadline_misses"] and (h["stall_clusters"] == 0) == (m["deadline_misses"] == 0)
+        assert h["likely_cause"] is None or isinstance(h["likely_cause"], str)
     assert p.metrics["actuation_delay_p50_s"] is not None and 0 <= p.metrics["actuation_delay_p50_s"] < 0.05
     # the verdict last: only it depends on the loops keeping time
     if not (p.metrics["stabilized"] and c.metrics["stabilized"]):

@@ -38,7 +38,7 @@ from controller.metrics import STABLE_WINDOW_S
 from hil.errors import ConfigError, HilError
 from hil.outputs import rundir as outputs
 from hil.outputs.recorder import ROW_COLUMNS, RunBuffers
-from hil.realtime import rt
+from hil.realtime import health, rt
 from hil.realtime.writer import LogWriterProcess
 from hil.rig import signals
 from hil.rig.disturbance import HeldSignal, white_noise_samples
@@ -103,6 +103,7 @@ class _Node:
         self.rows: list[tuple[float, ...]] = []
         self.lateness: list[float] = []
         self.sent = self.received = 0
+        self.health: dict[str, Any] | None = None  # metrics.json realtime_health of the node's loop
         self.epoch0 = self.perf0 = math.nan
         self.cpu = rt.pick_cpu(sc["run.cpu"], side)
         if self.out_dir is not None:
@@ -193,7 +194,7 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
                 started = _plant_hold(node, io, plant) if sc["plant.start"] == "on_command" else node.epoch0
                 if started >= 0:
                     loop = _PlantLoop(node, io, plant, started)
-                interrupted = loop is None or loop.run()
+                interrupted = loop is None or loop.run(report)
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -305,6 +306,7 @@ class _NodeLoop:
 
     def __init__(self, node: _Node, period: float, t0: float, p_start: float) -> None:
         self.node, self.period, self.t0, self.p_start = node, period, t0, p_start
+        self.pacer: health.Pacer | None = None
 
     def frame(self, msg: can.Message) -> None:
         """A valid frame from the other side (stamped with its reception time, logged)."""
@@ -318,17 +320,29 @@ class _NodeLoop:
         """The tick due at ``t``; True when its lateness counts (a tick of the run)."""
         raise NotImplementedError
 
-    def run(self) -> bool:
-        """The loop; True when stopped before the end."""
+    def run(self, report: dict[str, Any]) -> bool:
+        """The loop, paced by a :class:`hil.realtime.health.Pacer` for the scheduling ``report`` granted (as
+        `run`'s), the kernel's counters read around it into ``node.health``; True when stopped before the end."""
         node = self.node
-        bus, spin, lateness = node.bus, node.sc["run.spin_s"], node.lateness
+        self.pacer = pacer = health.pacer_for(node.sc["run.spin_s"], report)
+        before = health.Counters.read(report.get("cpu"))
+        try:
+            return self._run(pacer.recv_until)
+        finally:
+            pacer.finish()
+            node.health = health.health_metrics(node.lateness, health.counter_deltas(
+                before, health.Counters.read(report.get("cpu"))), pacer)
+
+    def _run(self, recv_until: Callable[[can.BusABC, float], can.Message | None]) -> bool:
+        node = self.node
+        bus, lateness = node.bus, node.lateness
         period, t0, p_start = self.period, self.t0, self.p_start
         received, frame, done, tick, stopped = node.received_frame, self.frame, self.done, self.tick, node.stopped
         perf = time.perf_counter
         k = 0
         while True:
             t = t0 + k * period
-            msg = recv_until(bus, p_start + t, spin)
+            msg = recv_until(bus, p_start + t)
             if msg is not None:  # a frame before the tick: it acts now, at its reception time
                 if received(msg):
                     frame(msg)
@@ -472,7 +486,7 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
         with rt.realtime_section(node.cpu, sc["run.rt_priority"], sc["run.idle_latency_us"]) as report:
             node.start_clock()
             loop = _ControllerLoop(node, fw, enc_id)
-            interrupted = loop.run()
+            interrupted = loop.run(report)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -668,4 +682,5 @@ def _timing(node: _Node, wall: float, report: dict[str, Any]) -> dict[str, Any]:
         "real_time_factor": sim / wall if wall > 0 else None,
         **rt.lateness_metrics(node.lateness),
         "realtime_setup": {**report, "writer": node.log.setup} if node.log is not None else report,
+        **({"realtime_health": node.health} if node.health is not None else {}),
     }
