@@ -498,6 +498,10 @@ class StreamedRecording:
             _animation_columns(self._rec, a["t"][idx], a["x"][idx], a["phi"][idx], self._pole)
         self._rows += len(table)
 
+    def flush(self) -> None:
+        """Everything sent so far written to the file (rerun's batcher emptied)."""
+        self._rec.flush()
+
     def frames(self, t: np.ndarray, latency: np.ndarray) -> None:
         """A chunk of delivered frames: their delivery times and latencies, s."""
         import rerun as rr  # only when a recording is written: rerun is a large import

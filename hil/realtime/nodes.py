@@ -494,8 +494,19 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
         _keep_freshness(store, "controller", fw)
     started = loop.started if loop is not None else None
     wall = time.perf_counter() - wall0
+    m, arrays = _controller_metrics(node, interrupted, started, overflows, fw.counters(),
+                                    rejected=fw.frames_rejected, safe_entries=fw.timeouts)
+    if fw.secoc_status() is not None:
+        m["secoc"] = {"controller": fw.secoc_status()}
+    return _controller_result(node, m, arrays, wall, report, interrupted)
+
+
+def _controller_metrics(node: _Node, interrupted: bool, started: float | None, overflows: int,
+                        counters: dict[str, Any], *, rejected: int, safe_entries: int | None,
+                        ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The controller node's metrics.json from what the firmware saw (the measured angle and cart position),
+    and its columns."""
     arrays = _arrays(node.rows)
-    # what the firmware saw: the measured angle and cart position
     m = _response_metrics(arrays["t"], arrays["x_meas"], arrays["phi_meas"], interrupted)
     m["stabilized"] = m["stabilized"] and measured_throughout(arrays["t"], arrays["state"])
     m.update({
@@ -504,13 +515,16 @@ def run_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None =
         "started_unix_s": None if started is None else node.epoch0 + started,
         "frames_sent": node.sent,
         "frames_received": node.received,
-        "frames_rejected": fw.frames_rejected,
-        "safe_entries": fw.timeouts,
+        "frames_rejected": rejected,
+        "safe_entries": safe_entries,
         "log_overflows": overflows,
-        "firmware": fw.counters(),
+        "firmware": counters,
     })
-    if fw.secoc_status() is not None:
-        m["secoc"] = {"controller": fw.secoc_status()}
+    return m, arrays
+
+
+def _controller_result(node: _Node, m: dict[str, Any], arrays: dict[str, np.ndarray], wall: float,
+                       report: dict[str, Any], interrupted: bool) -> NodeResult:
     m.update(_timing(node, wall, report))
     files = node.finish(m, arrays)
     return NodeResult("controller", m, arrays, {}, node.out_dir, files, interrupted)
@@ -626,20 +640,10 @@ def _run_pil_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | N
         fw.close()
     started = bridge.started if bridge is not None else None
     wall = time.perf_counter() - wall0
-    arrays = _arrays(node.rows)
-    m = _response_metrics(arrays["t"], arrays["x_meas"], arrays["phi_meas"], interrupted)
-    m["stabilized"] = m["stabilized"] and measured_throughout(arrays["t"], arrays["state"])
+    m, arrays = _controller_metrics(node, interrupted, started, overflows, counters,
+                                    rejected=counters["frames_rejected"], safe_entries=counters["timeouts"])
     stale = counters["e2e_status"]["nonewdata"] if counters["e2e_status"] else None
     m.update({
-        "side": "controller",
-        "wait_s": started,
-        "started_unix_s": None if started is None else node.epoch0 + started,
-        "frames_sent": node.sent,
-        "frames_received": node.received,
-        "frames_rejected": counters["frames_rejected"],
-        "safe_entries": counters["timeouts"],
-        "log_overflows": overflows,
-        "firmware": counters,
         "target": target,
         "pil_realtime": {
             "period_s": sc["controller.period_s"], "ticks": ticks, "ticks_lost": lost,
@@ -648,9 +652,7 @@ def _run_pil_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | N
             "stop_answer_s": drain,  # over a round trip: frames still queued on the link at the end
             "late_or_lost_fraction": ((lost + (stale or 0)) / (ticks + lost)) if ticks + lost else None},
     })
-    m.update(_timing(node, wall, report))
-    files = node.finish(m, arrays)
-    return NodeResult("controller", m, arrays, {}, node.out_dir, files, interrupted)
+    return _controller_result(node, m, arrays, wall, report, interrupted)
 
 
 def measured_throughout(t: np.ndarray, state: np.ndarray) -> bool:

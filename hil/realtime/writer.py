@@ -87,7 +87,11 @@ SERIES = {"rows": 17, "frame_t": 1, "frame_latency": 1, "input_t": 1, "input_u":
 _SERIES_ID = {name: i for i, name in enumerate(SERIES)}
 _FLUSH_BYTES = 2048  # the streams' buffer goes into the pipe at the first row after it holds this much
 _FULL_BYTES = select.PIPE_BUF - 256  # and at once when it holds this much (one write stays atomic)
-CHUNK_S = 0.5  # the child writes trace.csv and the recording every CHUNK_S
+CHUNK_S = 0.5  # the child writes trace.csv every CHUNK_S
+#: ... and the recording every RECORDING_CHUNK_S: rerun's file sink keeps an entry per chunk for the file's
+#: footer until the end, one chunk per series and send, so its memory grows with the number of sends (2.5-3 MB
+#: a minute at CHUNK_S; docs/realtime.md, "Memory")
+RECORDING_CHUNK_S = 5.0
 #: A pipe write up to this size is atomic: the record goes in whole or not at all (POSIX PIPE_BUF).
 _PIPE_BUF = select.PIPE_BUF
 _Message = can.Message
@@ -469,7 +473,8 @@ def _decode(buf: bytearray, start: int, write: Any, stream: Any = None) -> int:
 
 
 class _Outputs:
-    """The child's streamed outputs: spool files, trace.csv and recording.rrd, written every CHUNK_S."""
+    """The child's streamed outputs: spool files and trace.csv written every CHUNK_S, recording.rrd every
+    RECORDING_CHUNK_S."""
 
     def __init__(self, config: dict[str, Any]) -> None:
         from hil.outputs import recorder
@@ -496,6 +501,8 @@ class _Outputs:
                                                         recording_name=rec["recording_name"],
                                                         period_s=rec["period_s"])
         self._names = list(SERIES)
+        self._rec_tables: list[np.ndarray] = []  # the ticks not yet sent to the recording
+        self._next_recording = time.monotonic() + RECORDING_CHUNK_S
 
     def value(self, series: int, data: bytes) -> None:
         if series < 0:
@@ -514,8 +521,8 @@ class _Outputs:
         elif series == 2 and self.recording is not None:
             self._frame_latency += data
 
-    def chunk(self) -> None:
-        """Write what came since the last chunk."""
+    def chunk(self, final: bool = False) -> None:
+        """Write what came since the last chunk (to the recording: since its last, every RECORDING_CHUNK_S)."""
         path = None
         try:
             if self._rows:
@@ -527,15 +534,20 @@ class _Outputs:
                     self._recorder.write_trace_rows(self.trace, cols)
                     self.trace.flush()
                 if self.recording is not None:
-                    path = self.rrd_path
-                    self.recording.rows(table)
-            if self.recording is not None and self._frame_t:
+                    self._rec_tables.append(table)
+            if self.recording is not None and (final or time.monotonic() >= self._next_recording):
+                self._next_recording = time.monotonic() + RECORDING_CHUNK_S
                 path = self.rrd_path
-                n = min(len(self._frame_t), len(self._frame_latency)) // 8
-                t = np.frombuffer(bytes(self._frame_t[:8 * n]), dtype="<f8")
-                lat = np.frombuffer(bytes(self._frame_latency[:8 * n]), dtype="<f8")
-                del self._frame_t[:8 * n], self._frame_latency[:8 * n]
-                self.recording.frames(t, lat)
+                if self._rec_tables:
+                    self.recording.rows(np.concatenate(self._rec_tables))
+                    self._rec_tables.clear()
+                if self._frame_t:
+                    n = min(len(self._frame_t), len(self._frame_latency)) // 8
+                    t = np.frombuffer(bytes(self._frame_t[:8 * n]), dtype="<f8")
+                    lat = np.frombuffer(bytes(self._frame_latency[:8 * n]), dtype="<f8")
+                    del self._frame_t[:8 * n], self._frame_latency[:8 * n]
+                    self.recording.frames(t, lat)
+                self.recording.flush()  # on disk now, not in rerun's batcher: a killed run keeps it
             for f in self._spools.values():
                 path = f.name
                 f.flush()
@@ -546,7 +558,7 @@ class _Outputs:
         """The last chunk, the recording finished (the CAN nodes' series, the dashboard), every file closed."""
         path = None
         try:
-            self.chunk()
+            self.chunk(final=True)
             for f in self._spools.values():
                 path = f.name
                 f.close()
