@@ -94,3 +94,39 @@ def test_two_processes_over_udp_multicast(tmp_path, first, fd):
     for side in ("plant", "controller"):
         (case,) = ET.parse(str(tmp_path / side) + ".xml").getroot().iter("testcase")
         assert case.get("name") == "expect.stabilized" and case.find("failure") is None
+
+
+@pytest.mark.slow  # two processes, a few seconds in real time
+def test_a_killed_plant_node_leaves_its_trace_and_recording(tmp_path):
+    """A node keeps nothing of its run in memory: SIGKILLed 3 s into a 20 s run, the plant node's trace.csv holds
+    its ticks to within a second of the kill (streamed by its writer process every 0.5 s), and recording.rrd is
+    a complete recording (rerun's own verifier)."""
+    import signal
+
+    import numpy as np
+
+    port = _free_port()
+    if not _multicast_works(port):
+        pytest.skip("no IP multicast on this machine's loopback (udp_multicast cannot connect two processes)")
+    plant = _node("plant", port, tmp_path / "plant", "--set", "run.duration_s=20")
+    controller = _node("controller", port, tmp_path / "controller", "--set", "run.duration_s=20")
+    trace = tmp_path / "plant" / "trace.csv"
+    deadline = time.time() + 60
+    while time.time() < deadline:  # the plant's run has begun: rows in its trace
+        if trace.exists() and len(trace.read_bytes().splitlines()) > 100:
+            break
+        time.sleep(0.05)
+    time.sleep(3.0)
+    rows_before_kill = len(trace.read_bytes().splitlines()) - 1
+    plant.send_signal(signal.SIGKILL)
+    plant.communicate(timeout=30)
+    controller.send_signal(signal.SIGINT)
+    controller.communicate(timeout=60)
+    time.sleep(1.0)  # the orphaned writer sees its pipe end and finishes the files
+    t = np.genfromtxt(trace, delimiter=",", names=True)["t"]
+    assert t.size >= rows_before_kill > 2000  # 1 kHz for 3 s at least, every row whole
+    assert np.all(np.diff(t) > 0)
+    verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(tmp_path / "plant" / "recording.rrd")],
+                            capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    assert not (tmp_path / "plant" / "metrics.json").exists()  # the run did not end: no verdict

@@ -99,19 +99,38 @@ class _Node:
         self.side, self.sc, self.bus, self.stop, self.own_ids = side, sc, bus, stop, own_ids
         self.fd = bool(sc["bus.fd"])
         self.out_dir = None if out_dir is None else Path(out_dir)
-        self.log: LogWriterProcess | None = None
-        self.rows: list[tuple[float, ...]] = []
-        self.lateness: list[float] = []
+        self.log: LogWriterProcess | None = None  # the writer process: CAN log, trace.csv, recording.rrd
+        self.can_log: LogWriterProcess | None = None  # the same, when it writes a CAN log
+        self.buffers = RunBuffers()
+        self.rows: Any = []  # each tick's row (recorder.ROW_COLUMNS): the writer's stream of them with a run folder
+        self._streams: dict[str, Any] = {}  # other series (:meth:`stream`), and after the run what they held
+        self._spooled: dict[str, np.ndarray] = {}
         self.sent = self.received = 0
-        self.health: dict[str, Any] | None = None  # metrics.json realtime_health of the node's loop
+        self.pacer: health.Pacer | None = None  # the loop's, and the kernel's counters over it
+        self.health_deltas: dict[str, Any] = {}
         self.epoch0 = self.perf0 = math.nan
         self.cpu = rt.pick_cpu(sc["run.cpu"], side)
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             sc.save(self.out_dir / "scenario.toml")
-            fmt = sc["bus.log_format"]
-            if fmt != "none":  # written by a process beside the loop's CPU, started before the real-time section
-                self.log = LogWriterProcess(self.out_dir / f"can.{fmt}", node=side, cpus=rt.writer_cpus(self.cpu))
+            # every file written by a process beside the loop's CPU, started before the real-time section, the
+            # trace and the recording streamed to it as `run` streams them: nothing of the run kept in memory
+            self.log = outputs.open_realtime_writer(sc, self.out_dir, record=True, cpus=rt.writer_cpus(self.cpu),
+                                                    node=side)
+            if self.log is not None:
+                self.buffers.stream_to(self.log)
+                self.rows = self.buffers.rows
+                self.can_log = self.log if self.log.path is not None else None
+        self.lateness: Any = self.stream("lateness")  # each tick's lateness, s
+
+    def stream(self, name: str) -> Any:
+        """A series of the run (hil.realtime.writer's ``SERIES``): the writer's stream, or a list without a run
+        folder; after :meth:`close_log`, :meth:`series` has its values."""
+        self._streams[name] = stream = self.log.stream(name) if self.log is not None else []
+        return stream
+
+    def series(self, name: str) -> Any:
+        return self._spooled.get(name, self._streams.get(name, []))
 
     def start_clock(self) -> None:
         """Start the node clock, in the real-time section (its set-up takes a while); frames queued before
@@ -127,9 +146,9 @@ class _Node:
         msg = data_frame(can_id, data, 0.0, fd=self.fd)
         self.bus.send(msg)
         self.sent += 1
-        if self.log is not None:
+        if self.can_log is not None:
             msg.timestamp, msg.is_rx = time.time(), False
-            self.log.on_message_received(msg)
+            self.can_log.on_message_received(msg)
 
     def received_frame(self, msg: can.Message) -> bool:
         """Stamp a received frame with its reception time (Unix time) and log it; False for error frames and
@@ -137,8 +156,8 @@ class _Node:
         if msg.is_error_frame or msg.arbitration_id in self.own_ids:
             return False
         msg.timestamp = rx_time(msg)
-        if self.log is not None:
-            self.log.on_message_received(msg)
+        if self.can_log is not None:
+            self.can_log.on_message_received(msg)
         return True
 
     def stopped(self) -> bool:
@@ -151,21 +170,34 @@ class _Node:
         raise HilError(f"{self.side} node: no valid {what} within run.wait_s = {self.sc['run.wait_s']:g} s on "
                        f"{where} (is the other side running on the same bus?)")
 
-    def close_log(self) -> int:
-        """Stop the log writer and close the file; returns the frames the full pipe could not take."""
+    def close_log(self, secoc_bursts: list[tuple[float, int]] | None = None) -> int:
+        """Stop the writer process (the recording finished with the SecOC bursts), then read its streams back;
+        returns the frames the full pipe could not take."""
+        self.buffers.secoc_bursts = list(secoc_bursts or [])
         if self.log is None:
             return 0
-        self.log.stop()
+        try:
+            try:
+                self.log.finish(None, self.buffers.secoc_bursts)
+            finally:
+                self.log.stop()
+            self.buffers.collect(self.log)
+            self._spooled = {name: self.log.spooled(name) for name in self._streams}
+            self.rows, self.lateness = [], self._spooled["lateness"]
+        finally:
+            self.log.remove_spool()
         return self.log.overflows
 
-    def finish(self, metrics: dict[str, Any], arrays: dict[str, np.ndarray],
-               secoc_bursts: list[tuple[float, int]] | None = None) -> list[Path]:
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The run's columns (after :meth:`close_log`)."""
+        return self.buffers.arrays() if self.log is not None else _arrays(self.rows)
+
+    def finish(self, metrics: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[Path]:
         if self.out_dir is None:
             return []
-        buffers = RunBuffers()
-        buffers.secoc_bursts = secoc_bursts or []
         with signals.deferred():  # a signal now is only remembered (hil.cli.main maps it): the files are finished
-            return outputs.write_run(self.out_dir, self.sc, arrays, buffers, metrics, record=True)
+            return outputs.write_run(self.out_dir, self.sc, arrays, self.buffers, metrics, record=True,
+                                     streamed=self.log is not None)
 
 
 def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None,
@@ -200,10 +232,10 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         finally:
             if sender is not None:
                 sender.stop()
-            overflows = node.close_log()
+            overflows = node.close_log(io.secoc_burst_list())
             _keep_freshness(store, "plant", io)
         wall = time.perf_counter() - wall0
-    arrays = _arrays(node.rows)
+    arrays = node.arrays()
     m = _response_metrics(arrays["t"], arrays["x"], arrays["phi"], interrupted)
     m.update({
         "side": "plant",
@@ -216,15 +248,16 @@ def run_plant_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | None = None
         "watchdog_trips": io.watchdog_trips,
         "encoder_saturations": io.encoder_saturations,
         "log_overflows": overflows,
-        **rt.percentiles("actuation_delay", loop.actuation if loop else []),
+        **rt.percentiles("actuation_delay", node.series("actuation")),
     })
     if io.secoc_status() is not None:
         m["secoc"] = {"plant": io.secoc_status()}
     if sender is not None:
         m["restbus"] = {**plan_metrics(plan, sender.restbus_sent), "late_max_s": sender.late_max_s}
-    m.update(_timing(node, wall, report))
-    inputs = {"t": np.asarray(loop.in_t if loop else []), "u": np.asarray(loop.in_u if loop else [])}
-    files = node.finish(m, arrays, io.secoc_burst_list())
+    m.update(_timing(node, wall, report, arrays["t"].size))
+    inputs = {"t": np.asarray(node.buffers.input_t if loop else []),
+              "u": np.asarray(node.buffers.input_u if loop else [])}
+    files = node.finish(m, arrays)
     return NodeResult("plant", m, arrays, inputs, node.out_dir, files, interrupted)
 
 
@@ -306,7 +339,6 @@ class _NodeLoop:
 
     def __init__(self, node: _Node, period: float, t0: float, p_start: float) -> None:
         self.node, self.period, self.t0, self.p_start = node, period, t0, p_start
-        self.pacer: health.Pacer | None = None
 
     def frame(self, msg: can.Message) -> None:
         """A valid frame from the other side (stamped with its reception time, logged)."""
@@ -322,16 +354,16 @@ class _NodeLoop:
 
     def run(self, report: dict[str, Any]) -> bool:
         """The loop, paced by a :class:`hil.realtime.health.Pacer` for the scheduling ``report`` granted (as
-        `run`'s), the kernel's counters read around it into ``node.health``; True when stopped before the end."""
+        `run`'s, ``node.pacer``), the kernel's counters read around it (``node.health_deltas``); True when
+        stopped before the end."""
         node = self.node
-        self.pacer = pacer = health.pacer_for(node.sc["run.spin_s"], report)
+        node.pacer = pacer = health.pacer_for(node.sc["run.spin_s"], report)
         before = health.Counters.read(report.get("cpu"))
         try:
             return self._run(pacer.recv_until)
         finally:
             pacer.finish()
-            node.health = health.health_metrics(node.lateness, health.counter_deltas(
-                before, health.Counters.read(report.get("cpu"))), pacer)
+            node.health_deltas = health.counter_deltas(before, health.Counters.read(report.get("cpu")))
 
     def _run(self, recv_until: Callable[[can.BusABC, float], can.Message | None]) -> bool:
         node = self.node
@@ -366,9 +398,10 @@ class _PlantLoop(_NodeLoop):
         sc = node.sc
         super().__init__(node, sc["sensor.period_s"], 0.0, node.perf0 + (started - node.epoch0))
         self.io, self.plant, self.started = io, plant, started
-        self.actuation: list[float] = []
-        self.in_t: list[float] = [0.0]
-        self.in_u: list[float] = [io.u_applied]
+        self.actuation = node.stream("actuation")  # each command's reception to its application, s
+        self.in_t, self.in_u = node.buffers.input_t, node.buffers.input_u  # the FMU input's changes
+        self.in_t.append(0.0)
+        self.in_u.append(io.u_applied)
         self.end = sc["run.duration_s"] + 1e-12
         self.has_stop = sc["plant.track_limit"] > 0.0
         self.disturbance = _disturbance(sc, sc["run.duration_s"])
@@ -506,7 +539,7 @@ def _controller_metrics(node: _Node, interrupted: bool, started: float | None, o
                         ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The controller node's metrics.json from what the firmware saw (the measured angle and cart position),
     and its columns."""
-    arrays = _arrays(node.rows)
+    arrays = node.arrays()
     m = _response_metrics(arrays["t"], arrays["x_meas"], arrays["phi_meas"], interrupted)
     m["stabilized"] = m["stabilized"] and measured_throughout(arrays["t"], arrays["state"])
     m.update({
@@ -525,7 +558,7 @@ def _controller_metrics(node: _Node, interrupted: bool, started: float | None, o
 
 def _controller_result(node: _Node, m: dict[str, Any], arrays: dict[str, np.ndarray], wall: float,
                        report: dict[str, Any], interrupted: bool) -> NodeResult:
-    m.update(_timing(node, wall, report))
+    m.update(_timing(node, wall, report, arrays["t"].size))
     files = node.finish(m, arrays)
     return NodeResult("controller", m, arrays, {}, node.out_dir, files, interrupted)
 
@@ -675,14 +708,15 @@ def _response_metrics(t: np.ndarray, x: np.ndarray, phi: np.ndarray, interrupted
     return {**outputs.response_metrics(t, x, phi, interrupted), "ticks": int(t.size)}
 
 
-def _timing(node: _Node, wall: float, report: dict[str, Any]) -> dict[str, Any]:
-    sim = float(len(node.rows)) * (node.sc["sensor.period_s"] if node.side == "plant"
-                                   else node.sc["controller.period_s"])
+def _timing(node: _Node, wall: float, report: dict[str, Any], ticks: int) -> dict[str, Any]:
+    """The timing keys of a node's metrics.json (after :meth:`_Node.close_log`)."""
+    sim = float(ticks) * (node.sc["sensor.period_s"] if node.side == "plant" else node.sc["controller.period_s"])
     return {
         "sim_time_s": sim,
         "wall_time_s": wall,
         "real_time_factor": sim / wall if wall > 0 else None,
         **rt.lateness_metrics(node.lateness),
         "realtime_setup": {**report, "writer": node.log.setup} if node.log is not None else report,
-        **({"realtime_health": node.health} if node.health is not None else {}),
+        **({"realtime_health": health.health_metrics(node.lateness, node.health_deltas, node.pacer)}
+           if node.pacer is not None else {}),
     }
