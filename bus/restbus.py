@@ -425,6 +425,12 @@ def release_times(m: RestbusMessage, t_end: float) -> list[float]:
 
 # -- a real bus --------------------------------------------------------------------------------------------------
 
+#: The restbus process's wake-up granule on a real bus: it sends every frame released since its last wake-up,
+#: at most once per granule (1740 wake-ups a second for the Ford DBC's 149 messages at one a release, 21 % of a
+#: CPU; docs/restbus.md).
+RELEASE_GRANULE_S = 1e-3
+
+
 def _sender_main(plan: RestbusPlan, bus_args: tuple, origin: float, t_end: float, spin_s: float, ready: Any,
                  stop: Any, counts: Any, late: Any, cpus: tuple[int, ...]) -> None:
     """The restbus process: open the bus, send every release at ``origin + t`` (wall clock), count."""
@@ -444,28 +450,32 @@ def _sender_main(plan: RestbusPlan, bus_args: tuple, origin: float, t_end: float
         origin = max(origin, time.time())  # the schedule starts once the bus is open (spawning takes a while)
         ready.set()
         late_max = 0.0
+        woke = -math.inf
         while heap and not stop.is_set():
             t, i, k = heap[0]
             if t >= t_end:
                 break
-            deadline = origin + t
+            # the releases are served in granules: the process wakes at most once a RELEASE_GRANULE_S and sends
+            # every frame released by then (as an ECU's task on a 1 ms tick does), not once per release time
+            deadline = max(origin + t, woke + RELEASE_GRANULE_S)
             remaining = deadline - time.time()
             if remaining > spin_s:
                 stop.wait(min(remaining - spin_s, 0.05))
                 continue
             while time.time() < deadline:
                 pass
-            late_max = max(late_max, time.time() - deadline)
-            m = plan.messages[i]
-            msg = _frame(m, sources[i], time.time())
-            msg = can.Message(timestamp=msg.timestamp, arbitration_id=m.frame_id, is_extended_id=m.extended,
-                              data=msg.data)
-            try:
-                bus.send(msg)
-                counts[i] += 1
-            except can.CanError:
-                pass  # a full transmit queue: the frame is lost, as an ECU's would be
-            heapq.heapreplace(heap, (m.offset_s + (k + 1) * m.period_s, i, k + 1))
+            now = woke = time.time()
+            due = now - origin
+            while heap and heap[0][0] <= due and heap[0][0] < t_end:
+                t, i, k = heap[0]
+                late_max = max(late_max, now - (origin + t))
+                m = plan.messages[i]
+                try:
+                    bus.send(_frame(m, sources[i], time.time()))
+                    counts[i] += 1
+                except can.CanError:
+                    pass  # a full transmit queue: the frame is lost, as an ECU's would be
+                heapq.heapreplace(heap, (m.offset_s + (k + 1) * m.period_s, i, k + 1))
         late.value = late_max
     finally:
         bus.shutdown()
