@@ -76,3 +76,39 @@ def test_a_restbus_channel_marks_its_plans_classical_ids():
     plan = load_plan(FORD, exclude=["TorqueDataEngFlags"], fd_bus=True, fd_as_classic=True)
     ch = RestbusChannel(ChannelConfig(bitrate=BITRATE, fd=True, data_bitrate=DATA_BITRATE), plan)
     assert ch._classic_ids == plan.classic_ids and 0x100 not in ch._classic_ids
+
+
+@pytest.mark.slow  # the restbus process started twice (about 2 s each)
+def test_the_restbus_process_sends_fd_messages_as_fd_frames_on_a_real_bus():
+    """On an FD udp_multicast bus the restbus process sends the DBC's FD messages as FD frames with bit rate
+    switch, and its classical ones (fd_as_classic) as classical frames, each with its DBC length."""
+    import time
+
+    from bus.canbus import UDP_MULTICAST_GROUP
+    from bus.restbus import RestbusSender
+    from test_two_processes import _free_port, _multicast_works
+
+    port = _free_port()
+    if not _multicast_works(port):
+        pytest.skip("no IP multicast on this machine's loopback")
+    args = ("udp_multicast", UDP_MULTICAST_GROUP, None, {"port": port, "fd": True})
+    for fd_as_classic in (False, True):
+        plan = load_plan(FORD, nodes=["ABS_ESC"], exclude=["TorqueDataEngFlags"], fd_bus=True,
+                         fd_as_classic=fd_as_classic)
+        by_id = {m.frame_id: m for m in plan.messages}
+        with can.Bus(interface="udp_multicast", channel=UDP_MULTICAST_GROUP, port=port, fd=True) as listener:
+            sender = RestbusSender(plan, args, t_end=1.0)
+            sender.start(time.time())
+            got: list[can.Message] = []
+            deadline = time.time() + 3.0
+            while time.time() < deadline and len(got) < 200:
+                msg = listener.recv(0.2)
+                if msg is not None:
+                    got.append(msg)
+            sender.stop()
+        assert len(got) >= 100
+        for msg in got:
+            m = by_id[msg.arbitration_id]
+            assert msg.is_fd is m.fd and len(msg.data) == m.dlc
+            assert msg.bitrate_switch is m.fd
+        assert any(m.fd for m in plan.messages) is not fd_as_classic
