@@ -429,6 +429,8 @@ def release_times(m: RestbusMessage, t_end: float) -> list[float]:
 #: at most once per granule (1740 wake-ups a second for the Ford DBC's 149 messages at one a release, 21 % of a
 #: CPU; docs/restbus.md).
 RELEASE_GRANULE_S = 1e-3
+#: How often the restbus process looks whether it was told to stop (a multiprocessing Event's lock each time).
+STOP_CHECK_S = 0.05
 
 
 def _sender_main(plan: RestbusPlan, bus_args: tuple, origin: float, t_end: float, spin_s: float, ready: Any,
@@ -451,16 +453,22 @@ def _sender_main(plan: RestbusPlan, bus_args: tuple, origin: float, t_end: float
         ready.set()
         late_max = 0.0
         woke = -math.inf
-        while heap and not stop.is_set():
+        check_stop = 0.0  # the stop event is looked at every STOP_CHECK_S (each look takes its lock)
+        while heap:
             t, i, k = heap[0]
             if t >= t_end:
                 break
             # the releases are served in granules: the process wakes at most once a RELEASE_GRANULE_S and sends
             # every frame released by then (as an ECU's task on a 1 ms tick does), not once per release time
             deadline = max(origin + t, woke + RELEASE_GRANULE_S)
-            remaining = deadline - time.time()
+            now = time.time()
+            if now >= check_stop:
+                if stop.is_set():
+                    break
+                check_stop = now + STOP_CHECK_S
+            remaining = deadline - now
             if remaining > spin_s:
-                stop.wait(min(remaining - spin_s, 0.05))
+                time.sleep(min(remaining - spin_s, STOP_CHECK_S))
                 continue
             while time.time() < deadline:
                 pass
