@@ -37,7 +37,7 @@ from controller.firmware import STATE_RUN
 from controller.metrics import STABLE_WINDOW_S
 from hil.errors import ConfigError, HilError
 from hil.outputs import rundir as outputs
-from hil.outputs.recorder import ROW_COLUMNS, RunBuffers
+from hil.outputs.recorder import RunBuffers
 from hil.realtime import health, rt
 from hil.realtime.writer import LogWriterProcess
 from hil.rig import signals
@@ -101,8 +101,7 @@ class _Node:
         self.out_dir = None if out_dir is None else Path(out_dir)
         self.log: LogWriterProcess | None = None  # the writer process: CAN log, trace.csv, recording.rrd
         self.can_log: LogWriterProcess | None = None  # the same, when it writes a CAN log
-        self.buffers = RunBuffers()
-        self.rows: Any = []  # each tick's row (recorder.ROW_COLUMNS): the writer's stream of them with a run folder
+        self.buffers = RunBuffers()  # each tick's row (.rows) and the plant's input changes, streamed with a folder
         self._streams: dict[str, Any] = {}  # other series (:meth:`stream`), and after the run what they held
         self._spooled: dict[str, np.ndarray] = {}
         self.sent = self.received = 0
@@ -119,9 +118,13 @@ class _Node:
                                                     node=side)
             if self.log is not None:
                 self.buffers.stream_to(self.log)
-                self.rows = self.buffers.rows
                 self.can_log = self.log if self.log.path is not None else None
         self.lateness: Any = self.stream("lateness")  # each tick's lateness, s
+
+    @property
+    def rows(self) -> Any:
+        """Each tick's row (recorder.ROW_COLUMNS): a list, or the writer's stream of them with a run folder."""
+        return self.buffers.rows
 
     def stream(self, name: str) -> Any:
         """A series of the run (hil.realtime.writer's ``SERIES``): the writer's stream, or a list without a run
@@ -183,14 +186,14 @@ class _Node:
                 self.log.stop()
             self.buffers.collect(self.log)
             self._spooled = {name: self.log.spooled(name) for name in self._streams}
-            self.rows, self.lateness = [], self._spooled["lateness"]
+            self.lateness = self._spooled["lateness"]
         finally:
             self.log.remove_spool()
         return self.log.overflows
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The run's columns (after :meth:`close_log`)."""
-        return self.buffers.arrays() if self.log is not None else _arrays(self.rows)
+        return self.buffers.arrays()
 
     def finish(self, metrics: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[Path]:
         if self.out_dir is None:
@@ -605,12 +608,11 @@ class _PilBridge:
                     if not node.received_frame(msg):
                         continue
                     node.received += 1
-                    self.link.send(can.Message(arbitration_id=self.enc_id, data=bytes(msg.data),
-                                               is_extended_id=False))
+                    data = bytes(msg.data)
+                    self.link.send(can.Message(arbitration_id=self.enc_id, data=data, is_extended_id=False))
                     self.to_target += 1
-                    now = time.time()
-                    node.lateness.append(now - msg.timestamp)  # the frame's time on this node, to the link
-                    if usable(self.enc.unpack(bytes(msg.data))) and self.started is None:
+                    node.lateness.append(time.time() - msg.timestamp)  # the frame's time on this node, to the link
+                    if usable(self.enc.unpack(data)) and self.started is None:
                         self.started = msg.timestamp - node.epoch0
             raise self.failure if self.failure is not None else HilError("PIL bridge stopped")
         finally:
@@ -696,11 +698,6 @@ def measured_throughout(t: np.ndarray, state: np.ndarray) -> bool:
         return False
     judged = t > t[-1] - 2 * STABLE_WINDOW_S
     return bool(np.all(state[judged] == STATE_RUN))
-
-
-def _arrays(rows: list[tuple[float, ...]]) -> dict[str, np.ndarray]:
-    table = np.asarray(rows, dtype=float).reshape(-1, len(ROW_COLUMNS))
-    return {name: table[:, i].copy() for i, name in enumerate(ROW_COLUMNS)}
 
 
 def _response_metrics(t: np.ndarray, x: np.ndarray, phi: np.ndarray, interrupted: bool) -> dict[str, Any]:
