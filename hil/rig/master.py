@@ -166,8 +166,8 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
                                                        cpus=rt.writer_cpus(rt.pick_cpu(scenario["run.cpu"])))
                     if log is not None and log.path is not None:
                         rig.link.attach_log(log, batch=REALTIME_LOG_BATCH)
-                        if listen is not None:  # the writer logs the restbus: the loop's buses need not see it
-                            _rig_frames_only(scenario, rig.link)
+                        if rig.restbus_sender is not None:
+                            _log_restbus(scenario, rig.restbus, rig.link, listen)
                 elif record:
                     log = outputs.open_can_log(scenario, out_dir)
                     if log is not None:
@@ -508,7 +508,6 @@ def _restbus_sender(sc: Scenario, plan: Any, link: Any) -> Any:
     from hil.realtime.nodes import restbus_sender
     from hil.rig.wiring import rig_acceptance_filters
 
-    link.log_foreign = frozenset(m.frame_id for m in plan.messages)  # in the CAN log, as the controller receives them
     set_acceptance_filters(link.bus("plant"), rig_acceptance_filters(sc))  # on udp_multicast in the kernel too
     return restbus_sender(sc, plan, rt.pick_cpu(sc["run.cpu"]), t_end=sc["run.duration_s"])
 
@@ -532,13 +531,16 @@ def _restbus_listen(sc: Scenario, plan: Any) -> dict[str, Any] | None:
             "filters": filters}
 
 
-def _rig_frames_only(sc: Scenario, link: Any) -> None:
-    """Both of the loop's buses take the rig's frames only (the writer process logs the restbus)."""
+def _log_restbus(sc: Scenario, plan: Any, link: Any, listen: dict[str, Any] | None) -> None:
+    """The restbus in the run's CAN log: the writer process logs it from its own socket (``listen``), and then
+    both of the loop's buses take the rig's frames only; else the controller's bus receives it for the log."""
     from bus.canbus import set_acceptance_filters
     from hil.rig.wiring import rig_acceptance_filters
 
-    link.log_foreign = frozenset()
-    set_acceptance_filters(link.bus("controller"), rig_acceptance_filters(sc))
+    if listen is None:
+        link.log_foreign = frozenset(m.frame_id for m in plan.messages)  # as the controller receives them
+    else:
+        set_acceptance_filters(link.bus("controller"), rig_acceptance_filters(sc))
 
 
 @contextlib.contextmanager
