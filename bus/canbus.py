@@ -1,7 +1,10 @@
 """python-can buses for real-time runs: any interface by configuration, errors as one-line BusErrors."""
 from __future__ import annotations
 
+import errno
 import math
+import socket
+import struct
 import time
 from collections import deque
 from typing import Any
@@ -26,6 +29,11 @@ NO_BITRATE_INTERFACES = frozenset({"virtual", "udp_multicast"})
 UDP_MULTICAST_GROUP = "239.74.163.2"
 
 
+#: udp_multicast's reach (scenario key ``bus.multicast_scope``): ``host`` sends and joins the group on the
+#: loopback interface only, ``network`` on the interface of the default route as well (python-can's own).
+MULTICAST_SCOPES = ("host", "network")
+
+
 def default_channel(interface: str) -> str:
     """The channel used when the configuration names none."""
     return UDP_MULTICAST_GROUP if interface == "udp_multicast" else "cartpole-hil"
@@ -46,7 +54,44 @@ def set_acceptance_filters(bus: can.BusABC, filters: list[dict[str, Any]]) -> bo
     return udpfilter.attach(bus, filters)
 
 
-def open_bus(interface: str, channel: str, bitrate: int | None = None, **kwargs: Any) -> can.BusABC:
+def keep_on_host(bus: Any, group: str) -> None:
+    """Keep python-can's ``udp_multicast`` bus on this machine: its datagrams leave by the loopback interface and
+    it hears the group there only, not on the default route's network interface.
+
+    python-can joins the group on the interface of the default route and sends there (with a copy looped back
+    to this machine's members): every frame is then also a packet through the network device, which on a VM is
+    the hypervisor's work (a virtio queue kick and the host's processing). Measured on the 2-core VM of
+    docs/realtime.md: the restbus's 2700 frames a second through the network device doubled the steal on the
+    loop's CPU and made 5.9 % of its ticks late against 2.8 % without them; a process waking on the same schedule
+    without sending, or a CPU hog, made no difference. On the loopback interface the frames never reach the
+    device, and no other machine can send to the rig's bus or hear it. Raises BusError naming the group for an
+    IPv6 group or when the kernel refuses.
+    """
+    if ":" in group:
+        raise BusError(f"udp_multicast group '{group}' is IPv6: the loopback interface carries no IPv6 multicast, so "
+                       f"bus.multicast_scope 'host' needs an IPv4 group (default {UDP_MULTICAST_GROUP}); "
+                       f"bus.multicast_scope=network sends it on the network")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, fileno=socket.dup(bus.fileno()))  # the same socket
+    packed, here = socket.inet_aton(group), socket.inet_aton("127.0.0.1")
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, here)
+        try:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, packed + here)
+        except OSError as exc:
+            if exc.errno != errno.EADDRINUSE:
+                raise
+            return  # python-can's join already chose the loopback interface (a machine without a network)
+        # python-can's join, on the default route's interface
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, packed + struct.pack("@I", socket.INADDR_ANY))
+    except OSError as exc:
+        raise BusError(f"udp_multicast group '{group}': cannot keep it on this machine's loopback interface "
+                       f"({exc.strerror or exc}); bus.multicast_scope=network sends it on the network") from exc
+    finally:
+        sock.close()
+
+
+def open_bus(interface: str, channel: str, bitrate: int | None = None, *, multicast_scope: str = "host",
+             **kwargs: Any) -> can.BusABC:
     """Open a python-can bus.
 
     Parameters
@@ -62,6 +107,9 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kwargs:
         Further interface options: ``fd=True`` opens a CAN FD bus (socketcan, udp_multicast, pcan, kvaser, ...;
         python-can's ``virtual`` carries FD frames either way), ``data_bitrate`` its data phase (at most
         8 Mbit/s on a real interface).
+    multicast_scope
+        ``udp_multicast`` only (:data:`MULTICAST_SCOPES`): ``host`` keeps the bus on this machine
+        (:func:`keep_on_host`), ``network`` is python-can's own (the default route's interface, other machines).
 
     Raises
     ------
@@ -81,15 +129,24 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kwargs:
     if data_bitrate is not None and data_bitrate > MAX_FD_DATA_BITRATE and interface not in UNLIMITED_INTERFACES:
         raise BusError(f"CAN interface '{interface}' channel '{channel}': data bitrate {data_bitrate} bit/s is "
                        f"above the CAN FD transceivers' 8 Mbit/s")
+    if multicast_scope not in MULTICAST_SCOPES:
+        raise BusError(f"udp_multicast scope must be one of {', '.join(MULTICAST_SCOPES)}, got {multicast_scope!r}")
     options = dict(kwargs)
     if bitrate is not None:
         options["bitrate"] = bitrate
     try:
-        return can.Bus(interface=interface, channel=channel, **options)
+        bus = can.Bus(interface=interface, channel=channel, **options)
     except Exception as exc:  # interfaces fail in their own ways (CanError, OSError, ImportError, NameError...)
         detail = " ".join(str(exc).split()) or type(exc).__name__
         rate = f"{bitrate} bit/s" if bitrate is not None else "default bitrate"
         raise BusError(f"cannot open CAN interface '{interface}' channel '{channel}' at {rate}: {detail}") from exc
+    if interface == "udp_multicast" and multicast_scope == "host":
+        try:
+            keep_on_host(bus, channel)
+        except BaseException:
+            bus.shutdown()
+            raise
+    return bus
 
 
 #: A received frame whose timestamp is further than this from the wall clock is not on the wall clock (some

@@ -69,7 +69,8 @@ def bus_args(sc: Scenario) -> tuple[str, str, int | None, dict[str, Any]]:
     """(interface, channel, bitrate, options) of the scenario's python-can bus."""
     interface = sc["bus.interface"]
     bitrate = None if interface in NO_BITRATE_INTERFACES else sc["bus.bitrate"]
-    options: dict[str, Any] = {"port": sc["bus.port"]} if interface == "udp_multicast" else {}
+    options: dict[str, Any] = {"port": sc["bus.port"], "multicast_scope": sc["bus.multicast_scope"]} \
+        if interface == "udp_multicast" else {}
     if sc["bus.fd"]:  # an FD bus (udp_multicast and socketcan: fd=True); the data phase where there is a bit rate
         options["fd"] = True
         if bitrate is not None:

@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping, Sequence
 import can
 import tomli_w
 
+from bus.canbus import MULTICAST_SCOPES
 from bus.errors import ConfigError as BusConfigError
 from bus.restbus import shipped_dbc_dir
 from bus.secoc import load_key
@@ -222,6 +223,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                             "frames"),
         "port": Key(43113, int, _in(1, 65535), "",
                     "udp_multicast: UDP port (two rigs on one machine need different ports)"),
+        "multicast_scope": Key("host", str, _one_of(*MULTICAST_SCOPES), "",
+                               "udp_multicast: host keeps the bus on this machine (the loopback interface); network "
+                               "also sends it on the default route's interface, to nodes on other machines (each "
+                               "frame a packet through the network device: on a VM the hypervisor's work, which "
+                               "makes a real-time loop later, docs/realtime.md)"),
         "latency_s": Key(50e-6, float, _in(0.0, 1.0), "", "driver and processing delay", "s"),
         "jitter_s": Key(10e-6, float, _in(0.0, 1.0), "", "random extra delay (see bus.channel)", "s"),
         "drop_rate": Key(0.0, float, _unit, "", "independent frame loss probability"),
