@@ -60,12 +60,13 @@ def keep_on_host(bus: Any, group: str) -> None:
 
     python-can joins the group on the interface of the default route and sends there (with a copy looped back
     to this machine's members): every frame is then also a packet through the network device, which on a VM is
-    the hypervisor's work (a virtio queue kick and the host's processing). Measured on the 2-core VM of
-    docs/realtime.md: the restbus's 2700 frames a second through the network device doubled the steal on the
-    loop's CPU and made 5.9 % of its ticks late against 2.8 % without them; a process waking on the same schedule
-    without sending, or a CPU hog, made no difference. On the loopback interface the frames never reach the
-    device, and no other machine can send to the rig's bus or hear it. Raises BusError naming the group for an
-    IPv6 group or when the kernel refuses.
+    the hypervisor's work per packet. Measured on this project's 2-core VM (docs/restbus.md): the restbus's 2700
+    frames a second through the device doubled the steal on the loop's CPU and made 5.9 % of its ticks late
+    against 2.8 % without them, while a process waking on the same schedule without sending, or a CPU hog, made
+    no difference; on the loopback interface a real-time run over udp_multicast was 0.2 % late with or without
+    the restbus. There no frame reaches the device, and no other machine hears the rig's bus or sends to it.
+    Raises BusError naming the group for an IPv6 group (the loopback interface carries no IPv6 multicast) or
+    when the kernel refuses.
     """
     if ":" in group:
         raise BusError(f"udp_multicast group '{group}' is IPv6: the loopback interface carries no IPv6 multicast, so "

@@ -426,8 +426,8 @@ def release_times(m: RestbusMessage, t_end: float) -> list[float]:
 # -- a real bus --------------------------------------------------------------------------------------------------
 
 #: The restbus process's wake-up granule on a real bus: it sends every frame released since its last wake-up,
-#: at most once per granule (1740 wake-ups a second for the Ford DBC's 149 messages at one a release, 21 % of a
-#: CPU; docs/restbus.md).
+#: at most once per granule (720-900 wake-ups a second for the Ford DBC's 149 messages, against 1740 at one a
+#: release; docs/restbus.md).
 RELEASE_GRANULE_S = 1e-3
 #: How often the restbus process looks whether it was told to stop (a multiprocessing Event's lock each time).
 STOP_CHECK_S = 0.05
