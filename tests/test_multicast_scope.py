@@ -73,8 +73,9 @@ def test_host_scope_keeps_every_frame_off_the_network_device(port, scope):
         assert received == FRAMES  # delivered here either way
     if scope == "host":
         assert sent_out < FRAMES // 10, f"{sent_out} packets left by {dev} for {FRAMES} host-only frames"
-    else:  # python-can's own: each frame also a packet through the device (other traffic may add a few)
-        assert sent_out >= FRAMES
+    else:  # python-can's own: each frame also a packet through the device (other traffic may add a few, and a
+        # loaded device drop some before they are counted: 263 of 300 counted beside two CPU hogs)
+        assert sent_out >= FRAMES // 2
 
 
 def test_a_host_bus_and_python_cans_own_bus_hear_each_other(port):
