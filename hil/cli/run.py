@@ -6,6 +6,7 @@ import datetime as _dt
 from pathlib import Path
 from typing import Any, Mapping
 
+from hil.outputs.recording_process import RecordingProcess
 from hil.realtime.rt import refusals
 
 # The rig (hil.rig.scenario, master, expect; hil.outputs.rundir) is imported where a run starts, in the functions
@@ -44,6 +45,19 @@ def _out_dir(text: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.list or args.show:
+        return _list_or_show(args)
+    # the recording's process first, so that it imports rerun while this one imports the rig and runs it; the
+    # run ends it when the scenario writes no recording (hil.outputs.recording_process)
+    recording = RecordingProcess.start()
+    try:
+        return _run(args, recording)
+    finally:
+        if recording is not None:
+            recording.cancel()
+
+
+def _list_or_show(args: argparse.Namespace) -> int:
     from hil.rig.scenario import SCHEMA, example_names, load_scenario  # the rig: see the note at the top
 
     if args.list:
@@ -53,10 +67,14 @@ def run(args: argparse.Namespace) -> int:
                 rule = f"  [{spec.rule}{' ' + spec.unit if spec.unit else ''}]" if spec.rule else ""
                 print(f"  {section}.{key} = {spec.default!r}{rule}  {spec.help}")
         return 0
+    print(load_scenario(args.scenario, args.overrides).to_toml(), end="")
+    return 0
+
+
+def _run(args: argparse.Namespace, recording: RecordingProcess | None) -> int:
+    from hil.rig.scenario import load_scenario  # the rig: see the note at the top
+
     scenario = load_scenario(args.scenario, args.overrides)  # validated before anything runs
-    if args.show:
-        print(scenario.to_toml(), end="")
-        return 0
     out = args.out or Path("logs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
     if scenario["run.mode"] == "realtime" and scenario["controller.firmware"].startswith("qemu-"):
         return _run_realtime_pil(args, scenario, out)
@@ -64,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
     from hil.rig.master import run_scenario
 
     with outputs.claim_out_dir(out, overwrite=args.overwrite):  # locked until the files are finished
-        result = run_scenario(scenario, out, progress=(not args.quiet) and scenario["run.progress"])
+        result = run_scenario(scenario, out, progress=(not args.quiet) and scenario["run.progress"],
+                              recording_process=recording)
         outcomes = verdict(scenario, result.metrics, args.junit, suite=f"run {scenario.source}")
     if not args.quiet:
         print(summary(result.metrics, scenario, outcomes))

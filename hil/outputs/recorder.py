@@ -7,13 +7,17 @@ metrics and the resolved scenario are written beside the recording; the CAN log 
 from __future__ import annotations
 
 import array
+import errno
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+
+from hil.outputs import files
 
 TRACE_COLUMNS = ("t", "x", "x_dot", "phi", "phi_dot", "phi_meas", "phi_dot_hat", "u_cmd", "u_applied")
 # Extra per-tick series kept for the recording (not in trace.csv's fixed column set).
@@ -349,6 +353,34 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
     _write_bursts(rec, buffers.secoc_bursts)
     _write_animation(rec, t, arrays["x"], arrays["phi"], pole_length)
     _close(rec)
+
+
+RRD_END = b"RRF2FOOT"  # a finished .rrd ends with its footer's magic and a 4-byte version
+
+
+def check_rrd_complete(path: Path) -> None:
+    """rerun writes the file on its own thread and only logs a write error: check that the footer is there."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        size = f.tell()
+        f.seek(max(0, size - len(RRD_END) - 4))
+        tail = f.read()
+    if not tail.startswith(RRD_END):
+        full = os.statvfs(path).f_bavail == 0
+        raise OSError(errno.ENOSPC if full else errno.EIO,
+                      os.strerror(errno.ENOSPC) if full else "rerun could not finish the recording")
+
+
+def write_recording(path: Path, arrays: Mapping[str, np.ndarray], buffers: Any, *, pole_length: float,
+                    recording_name: str) -> Path:
+    """recording.rrd (:func:`write_rerun`) written atomically and checked complete; OutputError naming it.
+    ``buffers``: what write_rerun reads of the run's RunBuffers (frame_t, frame_latency, can_error_history,
+    secoc_bursts)."""
+    def recording(tmp: Path) -> None:
+        write_rerun(tmp, arrays, buffers, pole_length=pole_length, recording_name=recording_name)
+        check_rrd_complete(tmp)
+
+    return files.write_atomic(path, recording)
 
 
 def _burst_frames(bursts: Sequence[tuple[float, int]]) -> np.ndarray:

@@ -22,7 +22,8 @@ from bus.errors import BusError
 from controller.metrics import is_stabilized, overshoot, settling_time, undershoot
 from hil.errors import ConfigError, OutputError
 from hil.outputs import files
-from hil.outputs.recorder import RunBuffers, write_metrics, write_rerun, write_trace
+from hil.outputs.recorder import RRD_END, RunBuffers, write_metrics, write_recording, write_trace
+from hil.outputs.recording_process import RecordingProcess
 from hil.realtime import rt
 from hil.realtime.writer import LogWriterProcess
 from hil.rig.scenario import Scenario
@@ -166,22 +167,6 @@ def _check_contents(path: Path, overwrite: bool) -> None:
             os.unlink(path / name)
 
 
-RRD_END = b"RRF2FOOT"  # a finished .rrd ends with its footer's magic and a 4-byte version
-
-
-def _check_rrd_complete(path: Path) -> None:
-    """rerun writes the file on its own thread and only logs a write error: check that the footer is there."""
-    with open(path, "rb") as f:
-        f.seek(0, os.SEEK_END)
-        size = f.tell()
-        f.seek(max(0, size - len(RRD_END) - 4))
-        tail = f.read()
-    if not tail.startswith(RRD_END):
-        full = os.statvfs(path).f_bavail == 0
-        raise OSError(errno.ENOSPC if full else errno.EIO,
-                      os.strerror(errno.ENOSPC) if full else "rerun could not finish the recording")
-
-
 def _plain_file(p: Path) -> bool:
     return p.is_file() and not p.is_symlink()
 
@@ -310,20 +295,47 @@ def compute_metrics(sc: Scenario, a: Mapping[str, np.ndarray], rig: Mapping[str,
 
 
 def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buffers: RunBuffers,
-              metrics: Mapping[str, Any], *, record: bool, streamed: bool = False) -> list[Path]:
+              metrics: Mapping[str, Any], *, record: bool, streamed: bool = False,
+              recording_process: RecordingProcess | None = None) -> list[Path]:
     """Write the run's files after its CAN log was closed, each atomically, metrics.json last; ``streamed``:
     trace.csv and recording.rrd were written while the run went (:func:`open_realtime_writer`), and are only
-    made durable here.
+    made durable here. ``recording_process``: started with the run, it writes recording.rrd while this writes
+    the other files (hil.outputs.recording_process); where it gives no answer, the recording is written here.
 
     Call it with the terminating signals held (hil.rig.signals.deferred). Raises OutputError naming the file.
     """
+    out_dir = Path(out_dir)
+    written = [out_dir / "scenario.toml"]
+    rrd = out_dir / "recording.rrd"
+    recording = record and sc["record.rerun"] and not streamed
+    handed = recording and recording_process is not None
+    if handed:  # first: it writes the recording while the files below are written
+        recording_process.hand_over(rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
+    try:
+        written += _log_and_trace(out_dir, sc, arrays, record=record, streamed=streamed)
+    except BaseException:
+        if handed:  # the recording is finished all the same; the first error is the one reported
+            with contextlib.suppress(Exception):
+                recording_process.finish()
+        raise
+    if recording:
+        if not (handed and recording_process.finish()):
+            write_recording(rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
+        written.append(rrd)
+    written.append(files.write_atomic(out_dir / "metrics.json", lambda tmp: write_metrics(tmp, metrics)))
+    files.fsync_dir(out_dir)
+    return written
+
+
+def _log_and_trace(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], *, record: bool,
+                   streamed: bool) -> list[Path]:
+    """The CAN log made durable and its DBC, and trace.csv (written here, or made durable when ``streamed``)."""
     # here, not at the top: `cartpole-hil run --help` imports this module, and these bring the codec and
     # cantools (a tenth of a second); a run has them loaded by now
     from bus.codec import write_effective_dbc
     from hil.rig.wiring import codec_config
 
-    out_dir = Path(out_dir)
-    written = [out_dir / "scenario.toml"]
+    written = []
     fmt = sc["bus.log_format"]
     if record and fmt != "none":
         log = out_dir / f"can.{fmt}"
@@ -341,12 +353,4 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
                 written.append(out_dir / name)
     elif sc["record.trace"]:
         written.append(files.write_atomic(out_dir / "trace.csv", lambda tmp: write_trace(tmp, arrays)))
-    if record and sc["record.rerun"] and not streamed:
-        def recording(tmp: Path) -> None:
-            write_rerun(tmp, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
-            _check_rrd_complete(tmp)
-
-        written.append(files.write_atomic(out_dir / "recording.rrd", recording))
-    written.append(files.write_atomic(out_dir / "metrics.json", lambda tmp: write_metrics(tmp, metrics)))
-    files.fsync_dir(out_dir)
     return written

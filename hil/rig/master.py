@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,7 @@ import numpy as np
 
 from bus.channel import LOG_BATCH, REALTIME_LOG_BATCH
 from hil.outputs.recorder import RunBuffers
+from hil.outputs.recording_process import RecordingProcess
 from hil.realtime import health, rt
 from hil.rig import signals
 from hil.rig.scenario import Scenario
@@ -136,15 +138,37 @@ def _close_firmware(fw: Any) -> None:
 
 
 def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: bool = True,
-                 progress: bool = False, fmu_path: Path | None = None, plant: Any = None) -> RunResult:
+                 progress: bool = False, fmu_path: Path | None = None, plant: Any = None,
+                 recording_process: RecordingProcess | None = None) -> RunResult:
     """Run a scenario and, with ``out_dir``, write its recording, CAN log, trace, metrics and scenario.
 
     ``plant``: an open ``FmuPlant`` to reuse (reset to the scenario's parameters and start, left open), as a
-    sweep worker does; by default the run loads its own from ``fmu_path``.
+    sweep worker does; by default the run loads its own from ``fmu_path``. ``recording_process``: one started
+    earlier (``cartpole-hil run`` starts it before it imports the rig); by default a lockstep run that writes a
+    recording starts its own here (hil.outputs.recording_process) unless this process has imported rerun
+    already. Either is ended when the run returns.
 
     Returns when the run completes or is interrupted (Ctrl-C): in both cases the files are complete and
     readable, and ``RunResult.interrupted`` says which.
     """
+    wanted = out_dir is not None and record and scenario["record.rerun"] and scenario["run.mode"] != "realtime"
+    if not wanted and recording_process is not None:
+        recording_process.cancel()
+        recording_process = None
+    elif wanted and recording_process is None and "rerun" not in sys.modules:
+        # first: it imports rerun while the rig is built and run; a process that has rerun already (a sweep
+        # worker, a test session) writes the recording itself, which costs less than a second interpreter
+        recording_process = RecordingProcess.start()
+    try:
+        return _run_scenario(scenario, out_dir, record=record, progress=progress, fmu_path=fmu_path, plant=plant,
+                             recording_process=recording_process)
+    finally:
+        if recording_process is not None:
+            recording_process.cancel()  # nothing left to end after its recording was written
+
+
+def _run_scenario(scenario: Scenario, out_dir: Path | None, *, record: bool, progress: bool,
+                  fmu_path: Path | None, plant: Any, recording_process: RecordingProcess | None) -> RunResult:
     from hil.outputs import rundir as outputs
     from hil.outputs.provenance import toml_header
 
@@ -221,8 +245,8 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
                 from hil.rig.pil import sil_difference
 
                 metrics["sil_difference"] = sil_difference(scenario, arrays, fmu_path=rig.fmu_path)
-        files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record, streamed=streamed) \
-            if out_dir is not None else []
+        files = outputs.write_run(out_dir, scenario, arrays, buffers, metrics, record=record, streamed=streamed,
+                                  recording_process=recording_process) if out_dir is not None else []
     interrupted = interrupted or bool(late)
     if lost is not None:
         raise lost

@@ -1,0 +1,173 @@
+"""recording.rrd of a lockstep run, written by a process of its own that starts with the run.
+
+Importing rerun and encoding the recording were most of a default run's time besides its loop: 0.35 s for the
+import, 0.3 s for pandas (below) and a quarter of a second for the dashboard and the columns, on this project's
+machine (docs/ARCHITECTURE.md, "Start-up"). A lockstep run that writes a recording starts this process first
+(:meth:`RecordingProcess.start`; ``cartpole-hil run`` does so before it imports the rig). The process imports
+rerun while the run loads its plant and runs its loop, and is handed the run's series when the loop ends, as
+one pickle through its stdin (:meth:`RecordingProcess.hand_over`). The run's process meanwhile writes trace.csv
+and the DBC; it then waits for the recording (:meth:`RecordingProcess.finish`) and writes metrics.json last, as
+before. The recording is :func:`hil.outputs.recorder.write_rerun`'s, the function a run without this process
+calls itself.
+
+pyarrow's ``pa.array`` of a Python list asks pandas whether the list is a pandas object, and imports pandas to
+find out (0.3 s); rerun builds its dashboard from such lists. This process holds no pandas object, so it tells
+pyarrow that there is no pandas (an import finder that refuses it, installed before anything imports
+pyarrow).
+
+When things go wrong nothing is lost:
+
+- The process runs in its own session and ignores SIGINT, SIGTERM and SIGHUP: a Ctrl-C reaches the run, which
+  finishes its files as it always does, this recording among them.
+- An error writing the file (a full disk) comes back as one OutputError naming recording.rrd.
+- If the process cannot be started, or ends without an answer (killed, crashed), the run writes the recording
+  itself (:meth:`RecordingProcess.finish` returns False).
+- If the run's process dies first, this one reads the end of its stdin and exits without writing.
+"""
+from __future__ import annotations
+
+import importlib.abc
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import threading
+import types
+from pathlib import Path
+from typing import Any, Mapping
+
+from hil.errors import OutputError
+
+#: How long :meth:`RecordingProcess.finish` waits for the recording before it writes the file itself, s.
+FINISH_TIMEOUT_S = 120.0
+
+
+class RecordingProcess:
+    """The process that writes one run's recording.rrd (the module's docstring says how and why)."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self._proc = proc
+        self._thread: threading.Thread | None = None
+        self._answer: tuple[bytes, bytes] | None = None
+
+    @classmethod
+    def start(cls) -> "RecordingProcess | None":
+        """Start the process (it imports rerun at once); None where it cannot be started (the run then writes
+        its recording itself)."""
+        try:
+            proc = subprocess.Popen([sys.executable, "-m", "hil.outputs.recording_process"],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    start_new_session=True, env={**os.environ, "PYTHONPATH": _import_path()})
+        except OSError:
+            return None
+        return cls(proc)
+
+    def hand_over(self, path: Path, arrays: Mapping[str, Any], buffers: Any, *, pole_length: float,
+                  recording_name: str) -> None:
+        """Send the run's series and start writing ``path``; returns at once (a thread feeds the pipe)."""
+        inputs = types.SimpleNamespace(frame_t=buffers.frame_t, frame_latency=buffers.frame_latency,
+                                       can_error_history=buffers.can_error_history,
+                                       secoc_bursts=list(buffers.secoc_bursts or ()))
+        payload = pickle.dumps({"path": str(path), "arrays": dict(arrays), "buffers": inputs,
+                                "pole_length": float(pole_length), "recording_name": recording_name},
+                               protocol=pickle.HIGHEST_PROTOCOL)
+        self._thread = threading.Thread(target=self._talk, args=(payload,), name="cartpole-hil-recording",
+                                        daemon=True)
+        self._thread.start()
+
+    def _talk(self, payload: bytes) -> None:
+        try:
+            self._answer = self._proc.communicate(payload, timeout=FINISH_TIMEOUT_S)
+        except (OSError, ValueError, subprocess.TimeoutExpired):
+            self._answer = None
+
+    def finish(self) -> bool:
+        """Wait for the recording: True when the process wrote it; False when it gave no answer (the caller
+        writes the recording itself). Raises OutputError naming the file when the process could not write it."""
+        if self._thread is None:
+            self.cancel()
+            return False
+        self._thread.join()
+        if self._answer is None:
+            self.cancel()
+            return False
+        out, err = self._answer
+        answer = _last_json(out)
+        if answer.get("written"):
+            return True
+        if "error" in answer:
+            raise OutputError(answer["error"])
+        return False  # killed or crashed before it answered (its stderr: `err`)
+
+    def cancel(self) -> None:
+        """End the process without a recording (the run wrote none, or writes it itself); safe to call twice."""
+        if self._proc.poll() is None:
+            self._proc.kill()
+        try:
+            self._proc.communicate(timeout=10.0)
+        except (OSError, ValueError, subprocess.TimeoutExpired):
+            pass
+
+
+def _import_path() -> str:
+    """PYTHONPATH for the process: the folder this package is imported from first, so that it runs this code."""
+    root = str(Path(__file__).resolve().parents[2])
+    rest = os.environ.get("PYTHONPATH", "")
+    return root + (os.pathsep + rest if rest else "")
+
+
+def _last_json(out: bytes) -> dict[str, Any]:
+    for line in reversed(out.decode("utf-8", "replace").splitlines()):
+        try:
+            answer = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(answer, dict):
+            return answer
+    return {}
+
+
+class _NoPandas(importlib.abc.MetaPathFinder):
+    """An import finder that refuses pandas: its import raises ModuleNotFoundError, as where it is not installed
+    (pyarrow's own import of it is compiled code that would take a ``None`` in sys.modules for the module)."""
+
+    def find_spec(self, name: str, path: Any = None, target: Any = None) -> None:
+        if name == "pandas" or name.startswith("pandas."):
+            raise ModuleNotFoundError(f"No module named {name!r} (the recording process does without it)", name=name)
+        return None
+
+
+def _child() -> int:
+    """The process: rerun imported, then one pickle read from stdin and its recording written."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    sys.meta_path.insert(0, _NoPandas())  # pyarrow: no pandas here (the module's docstring says why)
+    import rerun  # noqa: F401  (here, after pandas is hidden: the import this process takes off the run's path)
+
+    # the process's own: `cartpole-hil run --help` imports this module (for the class above), and numpy with it
+    # would double that command's time
+    from hil.outputs.recorder import write_recording
+
+    try:
+        job = pickle.load(sys.stdin.buffer)
+    except (EOFError, pickle.UnpicklingError):  # the run ended without handing anything over
+        return 0
+    path = Path(job["path"])
+    try:
+        write_recording(path, job["arrays"], job["buffers"], pole_length=job["pole_length"],
+                        recording_name=job["recording_name"])
+    except OutputError as exc:
+        print(json.dumps({"error": str(exc)}), flush=True)
+        return 1
+    print(json.dumps({"written": str(path)}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    code = _child()
+    sys.stdout.flush()
+    # the recording is on the disk (written, synced and renamed) and the answer said: end here, without the
+    # interpreter's teardown of rerun (0.15-0.25 s, which the run would wait for)
+    os._exit(code)

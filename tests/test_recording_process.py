@@ -1,0 +1,104 @@
+"""recording.rrd written by a process of its own (hil/outputs/recording_process.py): the same recording as the
+run's own process writes, read back with rerun's reader; and nothing lost when that process fails."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import types
+
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+
+from hil.errors import OutputError
+from hil.outputs import recording_process
+from hil.outputs.recorder import RRD_END
+from hil.outputs.recording_process import RecordingProcess
+from hil.rig.master import run_scenario
+from hil.rig.scenario import load_scenario
+
+SETTINGS = ["run.progress=false", "run.duration_s=1.0", "bus.drop_rate=0.05"]
+
+
+def _views(path) -> dict[str, dict[str, list]]:
+    """The dashboard of a recording: per view (by its name), every property of it and of its parts (legend
+    corner, axis range, contents, ...), the views' random ids left out."""
+    r = RrdReader(str(path))
+    props: dict[str, dict[str, list]] = {}
+    for chunk in r.stream(store=r.blueprints()[0]).to_chunks():
+        parts = chunk.entity_path.split("/")
+        if len(parts) < 3 or parts[1] != "view":
+            continue
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if ":" in name and not name.startswith("rerun."):
+                props.setdefault(parts[2], {})["/".join(parts[3:]) + "|" + name] = batch.column(name).to_pylist()
+    return {str(p["|ViewBlueprint:display_name"]): p for p in props.values()}
+
+
+def _data(path) -> pa.Table:
+    """Every column of the recording on the sim_time timeline, rows in time order."""
+    table = RrdReader(str(path)).stream().collect().reader("sim_time").to_arrow_table()
+    return table.select(sorted(table.column_names)).sort_by([(n, "ascending") for n in ("sim_time",)])
+
+
+def _run(tmp_path, name, fmu_path, recording_process=None):
+    return run_scenario(load_scenario(None, SETTINGS), tmp_path / name, fmu_path=fmu_path,
+                        recording_process=recording_process)
+
+
+def test_the_process_writes_the_recording_the_run_would_write_itself(fmu_path, tmp_path):
+    proc = RecordingProcess.start()
+    assert proc is not None
+    by_process = _run(tmp_path, "process", fmu_path, proc)
+    assert proc._answer is not None and b"written" in proc._answer[0]  # the process wrote it
+    in_process = _run(tmp_path, "in-process", fmu_path)  # this process has rerun: it writes the recording itself
+    assert (by_process.out_dir / "trace.csv").read_bytes() == (in_process.out_dir / "trace.csv").read_bytes()
+    a, b = _views(by_process.out_dir / "recording.rrd"), _views(in_process.out_dir / "recording.rrd")
+    assert len(a) == 13 and all(any(k.endswith("PlotLegend:corner") for k in v) for n, v in a.items()
+                                if "cart and pole" not in n)  # every plot's legend corner is there
+    assert a == b
+    assert _data(by_process.out_dir / "recording.rrd").equals(_data(in_process.out_dir / "recording.rrd"))
+
+
+def _inputs():
+    return types.SimpleNamespace(frame_t=[], frame_latency=[], can_error_history=None, secoc_bursts=[])
+
+
+def test_a_run_writes_the_recording_itself_when_the_process_is_gone(fmu_path, tmp_path):
+    proc = RecordingProcess.start()
+    assert proc is not None
+    proc._proc.kill()  # as the OOM killer or a kill -9 would
+    proc._proc.wait()
+    r = _run(tmp_path, "lost", fmu_path, proc)
+    rrd = (r.out_dir / "recording.rrd").read_bytes()
+    assert rrd[-12:-4] == RRD_END and (r.out_dir / "metrics.json").exists()
+    assert len(_views(r.out_dir / "recording.rrd")) == 13
+
+
+def test_an_error_of_the_process_is_one_output_error_naming_the_file(tmp_path):
+    (tmp_path / "a-file").write_text("not a folder")
+    target = tmp_path / "a-file" / "recording.rrd"
+    proc = RecordingProcess.start()
+    assert proc is not None
+    proc.hand_over(target, {"t": pa.array([0.0]).to_numpy()}, _inputs(), pole_length=1.0, recording_name="x")
+    with pytest.raises(OutputError, match=r"a-file/recording\.rrd: Not a directory"):
+        proc.finish()
+
+
+def test_the_process_writes_nothing_when_the_run_hands_nothing_over(tmp_path):
+    proc = RecordingProcess.start()
+    assert proc is not None
+    proc._proc.stdin.close()  # the run's process gone before its loop ended
+    assert proc._proc.wait(30) == 0
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pyarrow_in_the_process_converts_lists_without_importing_pandas():
+    code = ("import sys; from hil.outputs.recording_process import _NoPandas; sys.meta_path.insert(0, _NoPandas()); "
+            "import pyarrow as pa; a = pa.array([2, 1], type=pa.uint8()); "
+            "print(a.to_pylist(), 'pandas' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": recording_process._import_path()}).stdout
+    assert out.split() == ["[2,", "1]", "False"]
