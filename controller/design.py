@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.linalg import solve_continuous_are
 
 from controller import fuzzy
 from controller.errors import ConfigError, DesignError
@@ -105,6 +104,10 @@ def linearize_plant(p: PlantParams) -> tuple[np.ndarray, np.ndarray]:
 
 def lqr_gain(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: float) -> np.ndarray:
     """K of u = -K x from the continuous algebraic Riccati equation."""
+    # here, not at the top: scipy.linalg is a sixth of a second of a run's start-up, and a run whose gains come
+    # from the cache (cached_design) designs nothing
+    from scipy.linalg import solve_continuous_are
+
     try:
         p = solve_continuous_are(a, b, q, np.array([[r]]))
     except (np.linalg.LinAlgError, ValueError) as exc:  # no stabilising solution (e.g. an extreme plant)
@@ -138,7 +141,7 @@ def solve_pdc_lmis(cfg: DesignConfig, z_min: list[float], z_max: list[float]) ->
     V = x' S^-1 x on the blended closed loop at random points of the z box (check_lyapunov), before the result
     is accepted.
     """
-    import cvxpy as cp  # the one import left in a function (see hil.cli): seconds, and only without cached gains
+    import cvxpy as cp  # here, not at the top (see hil.cli): seconds, and only without cached gains
 
     p = cfg.params
     mats = [fuzzy.ts_matrices(fuzzy.corner(m, z_min, z_max), p) for m in range(fuzzy.N_RULES)]

@@ -17,13 +17,17 @@ see docs/controller-design.md.
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.metadata
+import json
 import math
+import os
 from typing import Sequence
 
 import numpy as np
-from scipy.linalg import expm
 
 from controller.errors import ConfigError
+from plant_fmu.toolchain import ToolchainError, cache_dir
 
 
 def hoicd_matrices(eps: float, alpha: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +69,10 @@ def foh_discretize(a: np.ndarray, b: np.ndarray, period_s: float) -> tuple[np.nd
     big[:n, :n] = a * period_s
     big[:n, n:n + m] = b * period_s
     big[n:n + m, n + m:] = np.eye(m)
+    # here, not at the top: scipy.linalg is a sixth of a second of a run's start-up, and a run finds the
+    # coefficients of its observers in the cache (_cached) once they were computed on this machine
+    from scipy.linalg import expm
+
     e = expm(big)
     phi, gam, lam = e[:n, :n], e[:n, n:n + m], e[:n, n + m:]
     return phi, gam - lam, lam
@@ -83,21 +91,73 @@ def _flat(*arrays: np.ndarray) -> tuple[float, ...]:
     return tuple(float(v) for arr in arrays for v in np.asarray(arr).ravel())
 
 
+def _source_key() -> str:
+    """What the coefficients depend on besides their arguments: this module's code and scipy's version."""
+    try:
+        scipy_version = importlib.metadata.version("scipy")
+    except importlib.metadata.PackageNotFoundError:
+        scipy_version = "-"
+    with open(__file__, "rb") as f:
+        return hashlib.sha256(f.read() + b"\0scipy=" + scipy_version.encode()).hexdigest()
+
+
+def _cached(kind: str, period_s: float, eps: float, coeffs: tuple[float, ...], n: int, compute) -> tuple[float, ...]:
+    """The coefficients from the build cache (plant_fmu.toolchain.cache_dir, owner-only), computed and stored
+    there the first time: the same doubles (JSON keeps a double exactly), without importing scipy in every run.
+    A missing, unreadable or malformed entry is computed again; a cache that cannot be used is left alone."""
+    key = json.dumps([kind, repr(period_s), repr(eps), [repr(c) for c in coeffs], type(period_s).__name__,
+                      _source_key()])
+    try:
+        folder = cache_dir(create=True)
+    except ToolchainError:
+        return compute()
+    path = folder / f"observer-{hashlib.sha256(key.encode()).hexdigest()[:32]}.json"
+    try:
+        with open(path, encoding="utf-8") as f:
+            entry = json.load(f)
+        values = entry["coefficients"]
+        if entry.get("key") == key and len(values) == n and all(isinstance(v, float) and math.isfinite(v)
+                                                               for v in values):
+            return tuple(values)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    values = compute()
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump({"key": key, "coefficients": list(values)}, f)
+        os.replace(tmp, path)
+    except OSError:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+    return values
+
+
+def _hoicd(period_s: float, eps: float, alpha: tuple[float, ...]) -> tuple[float, ...]:
+    phi, g0, g1 = foh_discretize(*hoicd_matrices(eps, alpha), period_s)
+    return _flat(phi, g0, g1)  # 9 + 3 + 3
+
+
+def _eso(period_s: float, eps: float, beta: tuple[float, ...]) -> tuple[float, ...]:
+    phi, g0, g1 = foh_discretize(*eso_matrices(eps, beta), period_s)
+    return _flat(phi, g0[:, 0], g1[:, 0], g0[:, 1], g1[:, 1])  # columns of g0/g1: measurement y, then v = b u
+
+
 # The filters' coefficients by their exact arguments (typed: 1 and 1.0 are different keys): a sweep builds the
 # same observers for every run, and the matrix exponential (with the BLAS threads it wakes) is most of a
-# firmware's construction.
+# firmware's construction; across processes they come from the build cache (_cached).
 @functools.lru_cache(maxsize=64, typed=True)
 def hoicd_coefficients(period_s: float, eps: float, alpha: tuple[float, ...]) -> tuple[float, ...]:
     """Phi (3x3, row-major), G0 and G1 of the differentiator discretised over ``period_s``."""
-    phi, g0, g1 = foh_discretize(*hoicd_matrices(eps, alpha), period_s)
-    return _flat(phi, g0, g1)  # 9 + 3 + 3
+    return _cached("hoicd", period_s, eps, alpha, 15, lambda: _hoicd(period_s, eps, alpha))
 
 
 @functools.lru_cache(maxsize=64, typed=True)
 def eso_coefficients(period_s: float, eps: float, beta: tuple[float, ...]) -> tuple[float, ...]:
     """Phi (3x3, row-major), G0 and G1 of y, G0 and G1 of v = b u of the ESO discretised over ``period_s``."""
-    phi, g0, g1 = foh_discretize(*eso_matrices(eps, beta), period_s)
-    return _flat(phi, g0[:, 0], g1[:, 0], g0[:, 1], g1[:, 1])  # columns of g0/g1: measurement y, then v = b u
+    return _cached("eso", period_s, eps, beta, 21, lambda: _eso(period_s, eps, beta))
 
 
 class Hoicd:

@@ -1,5 +1,8 @@
 """Observers: discrete filters against their continuous-time solution, and accuracy against Table 3."""
+import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -130,3 +133,44 @@ def test_cached_coefficients_equal_a_fresh_discretisation():
         fresh = _flat(phi, g0[:, 0], g1[:, 0], g0[:, 1], g1[:, 1])
         assert eso_coefficients(period, eps, coeffs) == fresh
         assert Eso(period, eps, coeffs).coefficients == fresh
+
+
+def _fresh_hoicd(period, eps, alpha):
+    from controller.observers import _flat, foh_discretize, hoicd_matrices
+
+    return _flat(*foh_discretize(*hoicd_matrices(eps, alpha), period))
+
+
+def test_coefficients_come_back_from_the_build_cache_as_the_same_doubles(tmp_path, monkeypatch):
+    """Computed once, stored in the build cache, read back by the next process (the lru cache cleared here):
+    the doubles foh_discretize gives, bit for bit; a damaged, foreign or non-finite entry is computed again."""
+    from controller import observers
+
+    monkeypatch.setenv("CARTPOLE_HIL_CACHE", str(tmp_path))
+    args = (1e-3, 0.01, (1.0, 3.0, 3.0))
+    observers.hoicd_coefficients.cache_clear()
+    first = observers.hoicd_coefficients(*args)
+    (entry,) = tmp_path.glob("observer-*.json")
+    observers.hoicd_coefficients.cache_clear()
+    assert observers.hoicd_coefficients(*args) == first == _fresh_hoicd(*args)
+    stored = json.loads(entry.read_text())
+    for damaged in ("{not json", json.dumps({**stored, "key": "another"}),
+                    json.dumps({**stored, "coefficients": stored["coefficients"][:-1]}),
+                    json.dumps({**stored, "coefficients": [float("nan")] * 15})):
+        entry.write_text(damaged)
+        observers.hoicd_coefficients.cache_clear()
+        assert observers.hoicd_coefficients(*args) == first
+        assert json.loads(entry.read_text()) == stored  # written again, whole
+    observers.hoicd_coefficients.cache_clear()
+
+
+def test_a_firmware_built_from_the_warm_cache_imports_no_scipy(fmu_path):
+    """The start-up claim (docs/ARCHITECTURE.md): once the gains and the observers' coefficients are cached, a
+    process that builds the default rig never imports scipy (a sixth of a second); the first one may."""
+    code = ("import sys; from hil.rig.master import Rig; from hil.rig.scenario import load_scenario; "
+            f"Rig(load_scenario(None, ['controller.observer=eso']), fmu_path={str(fmu_path)!r}).close(); "
+            f"Rig(load_scenario(None, []), fmu_path={str(fmu_path)!r}).close(); "
+            "print('scipy' in sys.modules)")
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+            for _ in range(2)]
+    assert runs[1] == ["False"], runs
