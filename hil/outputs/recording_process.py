@@ -50,16 +50,17 @@ class RecordingProcess:
     def __init__(self, proc: subprocess.Popen) -> None:
         self._proc = proc
         self._thread: threading.Thread | None = None
-        self._answer: tuple[bytes, bytes] | None = None
+        self._answer: tuple[bytes, Any] | None = None
 
     @classmethod
     def start(cls) -> "RecordingProcess | None":
         """Start the process (it imports rerun at once); None where it cannot be started (the run then writes
         its recording itself)."""
         try:
+            # stderr is the run's: a warning of rerun's reaches the user as it would from the run itself
             proc = subprocess.Popen([sys.executable, "-m", "hil.outputs.recording_process"],
-                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    start_new_session=True, env={**os.environ, "PYTHONPATH": _import_path()})
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
+                                    env={**os.environ, "PYTHONPATH": _import_path()})
         except OSError:
             return None
         return cls(proc)
@@ -93,13 +94,12 @@ class RecordingProcess:
         if self._answer is None:
             self.cancel()
             return False
-        out, err = self._answer
-        answer = _last_json(out)
+        answer = _last_json(self._answer[0])
         if answer.get("written"):
             return True
         if "error" in answer:
             raise OutputError(answer["error"])
-        return False  # killed or crashed before it answered (its stderr: `err`)
+        return False  # killed or crashed before it answered (what it said is on the run's stderr)
 
     def cancel(self) -> None:
         """End the process without a recording (the run wrote none, or writes it itself); safe to call twice."""
