@@ -102,3 +102,25 @@ def test_pyarrow_in_the_process_converts_lists_without_importing_pandas():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "PYTHONPATH": recording_process._import_path()}).stdout
     assert out.split() == ["[2,", "1]", "False"]
+
+
+def test_a_full_disk_is_an_error_naming_the_recording_not_a_hang(fmu_path, tmp_path):
+    """rerun (0.41) never returns from opening a file or flushing it once the disk is full: the process's
+    watcher answers for it (ENOSPC, naming the file), removes the temporary file and ends. Several rounds: the
+    hang came in about two of three."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(disk)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("needs root to mount a small tmpfs")
+    try:
+        arrays = _run(tmp_path, "source", fmu_path).trace
+        for _ in range(3):
+            proc = RecordingProcess.start()
+            assert proc is not None
+            proc.hand_over(disk / "recording.rrd", arrays, _inputs(), pole_length=1.0, recording_name="x")
+            with pytest.raises(OutputError, match=r"disk/recording\.rrd: No space left on device"):
+                proc.finish()
+            assert os.listdir(disk) == []
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)

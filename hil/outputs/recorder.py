@@ -11,6 +11,7 @@ import errno
 import json
 import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -339,7 +340,7 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
     rec = rr.RecordingStream(application_id, recording_id=recording_name)
     rec.save(str(path), default_blueprint=blueprint(values))
     if t.size == 0:  # interrupted before the first tick: an empty recording with its blueprint
-        _close(rec)
+        _close(rec, path)
         return
     times = [_time_column(t)]
     for s in (*SERIES, *(s for s, _ in nodes)):
@@ -352,7 +353,7 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
                          columns=rr.Scalars.columns(scalars=values[LATENCY.entity]))
     _write_bursts(rec, buffers.secoc_bursts)
     _write_animation(rec, t, arrays["x"], arrays["phi"], pole_length)
-    _close(rec)
+    _close(rec, path)
 
 
 RRD_END = b"RRF2FOOT"  # a finished .rrd ends with its footer's magic and a 4-byte version
@@ -405,13 +406,46 @@ def _write_bursts(rec: Any, bursts: Sequence[tuple[float, int]]) -> None:
                                                 level=["WARN"] * len(n)))
 
 
-def _close(rec: Any) -> None:
-    """The file sink writes on rerun's own thread: wait for it, then close the file (with its footer) now, not
-    whenever the stream is collected (in a Dask worker that came after the footer check, now and then)."""
+#: rerun's file sink never finishes a flush once the disk is full (0.41: its flush and disconnect wait forever),
+#: so a flush is waited for in slices, watching the disk and the file (:func:`flush_recording`).
+FLUSH_SLICE_S = 0.5
+#: A flush whose file has not grown for this long (the disk not full) is given up as an I/O error, s.
+FLUSH_STALL_S = 30.0
+
+
+def flush_recording(rec: Any, path: Path) -> None:
+    """``rec.flush()``, everything sent so far written to ``path``; OSError (ENOSPC) when the disk filled up and
+    the flush cannot finish, EIO when the file has stopped growing for FLUSH_STALL_S. After either the stream
+    cannot be closed (its disconnect would wait for the same flush): a process that gives up on it ends with
+    ``os._exit`` (hil.outputs.recording_process, hil.realtime.writer)."""
+    size, since = -1, time.monotonic()
+    while True:
+        try:
+            rec.flush(timeout_sec=FLUSH_SLICE_S)
+            return
+        except RuntimeError:  # not finished within the slice
+            pass
+        try:
+            full = os.statvfs(path).f_bavail == 0
+            now = os.path.getsize(path)
+        except OSError:
+            full, now = False, size
+        if full:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        if now != size:
+            size, since = now, time.monotonic()
+        elif time.monotonic() - since > FLUSH_STALL_S:
+            raise OSError(errno.EIO, f"rerun wrote nothing to the recording for {FLUSH_STALL_S:g} s")
+
+
+def _close(rec: Any, path: Path) -> None:
+    """The file sink writes on rerun's own thread: wait for it (:func:`flush_recording`, OSError on a full disk),
+    then close the file (with its footer) now, not whenever the stream is collected (in a Dask worker that came
+    after the footer check, now and then)."""
+    flush_recording(rec, path)
     try:
-        rec.flush()
         rec.disconnect()
-    except RuntimeError:  # the writer thread stopped (a full disk): the caller's footer check names the cause
+    except RuntimeError:  # the writer thread stopped: the caller's footer check names the cause
         pass
 
 
@@ -531,8 +565,8 @@ class StreamedRecording:
         self._rows += len(table)
 
     def flush(self) -> None:
-        """Everything sent so far written to the file (rerun's batcher emptied)."""
-        self._rec.flush()
+        """Everything sent so far written to the file (rerun's batcher emptied); OSError on a full disk."""
+        flush_recording(self._rec, self.path)
 
     def frames(self, t: np.ndarray, latency: np.ndarray) -> None:
         """A chunk of delivered frames: their delivery times and latencies, s."""
@@ -561,4 +595,4 @@ class StreamedRecording:
         values = {e: np.asarray(lo_hi, dtype=float) for e, lo_hi in self._extremes.items()}  # _y_range: extremes
         if values:
             self._rec.send_blueprint(blueprint(values), make_active=True, make_default=True)
-        _close(self._rec)
+        _close(self._rec, self.path)

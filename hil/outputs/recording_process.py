@@ -26,6 +26,7 @@ When things go wrong nothing is lost:
 """
 from __future__ import annotations
 
+import errno
 import importlib.abc
 import json
 import os
@@ -40,8 +41,9 @@ from typing import Any, Mapping
 
 from hil.errors import OutputError
 
-#: How long :meth:`RecordingProcess.finish` waits for the recording before it writes the file itself, s.
-FINISH_TIMEOUT_S = 120.0
+#: How long :meth:`RecordingProcess.finish` waits for the recording before it gives up on it, s (an hour's run
+#: takes about half a minute; a full disk is answered within a second, by the process's watcher).
+FINISH_TIMEOUT_S = 600.0
 
 
 class RecordingProcess:
@@ -51,6 +53,8 @@ class RecordingProcess:
         self._proc = proc
         self._thread: threading.Thread | None = None
         self._answer: tuple[bytes, Any] | None = None
+        self._timed_out = False
+        self._path: Path | None = None
 
     @classmethod
     def start(cls) -> "RecordingProcess | None":
@@ -74,6 +78,7 @@ class RecordingProcess:
         payload = pickle.dumps({"path": str(path), "arrays": dict(arrays), "buffers": inputs,
                                 "pole_length": float(pole_length), "recording_name": recording_name},
                                protocol=pickle.HIGHEST_PROTOCOL)
+        self._path = Path(path)
         self._thread = threading.Thread(target=self._talk, args=(payload,), name="cartpole-hil-recording",
                                         daemon=True)
         self._thread.start()
@@ -81,16 +86,23 @@ class RecordingProcess:
     def _talk(self, payload: bytes) -> None:
         try:
             self._answer = self._proc.communicate(payload, timeout=FINISH_TIMEOUT_S)
-        except (OSError, ValueError, subprocess.TimeoutExpired):
+        except subprocess.TimeoutExpired:
+            self._timed_out = True
+        except (OSError, ValueError):
             self._answer = None
 
     def finish(self) -> bool:
-        """Wait for the recording: True when the process wrote it; False when it gave no answer (the caller
-        writes the recording itself). Raises OutputError naming the file when the process could not write it."""
+        """Wait for the recording: True when the process wrote it; False when it ended without an answer (the
+        caller writes the recording itself). Raises OutputError naming the file when the process could not write
+        it, or did not finish within FINISH_TIMEOUT_S."""
         if self._thread is None:
             self.cancel()
             return False
         self._thread.join()
+        if self._timed_out:  # alive but silent: writing it here would most likely hang the same way
+            self.cancel()
+            raise OutputError(f"cannot write {self._path}: the recording process did not finish it within "
+                              f"{FINISH_TIMEOUT_S:g} s")
         if self._answer is None:
             self.cancel()
             return False
@@ -129,6 +141,9 @@ def _last_json(out: bytes) -> dict[str, Any]:
     return {}
 
 
+_ANSWER = threading.Lock()
+
+
 class _NoPandas(importlib.abc.MetaPathFinder):
     """An import finder that refuses pandas: its import raises ModuleNotFoundError, as where it is not installed
     (pyarrow's own import of it is compiled code that would take a ``None`` in sys.modules for the module)."""
@@ -148,21 +163,52 @@ def _child() -> int:
 
     # the process's own: `cartpole-hil run --help` imports this module (for the class above), and numpy with it
     # would double that command's time
-    from hil.outputs.recorder import write_recording
+    from hil.outputs.files import temporary_name
+    from hil.outputs.recorder import FLUSH_SLICE_S, write_recording
 
     try:
         job = pickle.load(sys.stdin.buffer)
     except (EOFError, pickle.UnpicklingError):  # the run ended without handing anything over
         return 0
     path = Path(job["path"])
+    done = threading.Event()
+    threading.Thread(target=_watch_the_disk, args=(path, temporary_name(path), done, FLUSH_SLICE_S),
+                     name="cartpole-hil-disk", daemon=True).start()
     try:
         write_recording(path, job["arrays"], job["buffers"], pole_length=job["pole_length"],
                         recording_name=job["recording_name"])
+        answer, code = {"written": str(path)}, 0
     except OutputError as exc:
-        print(json.dumps({"error": str(exc)}), flush=True)
-        return 1
-    print(json.dumps({"written": str(path)}), flush=True)
-    return 0
+        answer, code = {"error": str(exc)}, 1
+    with _ANSWER:  # one answer: this one, or the watcher's
+        done.set()
+        print(json.dumps(answer), flush=True)
+    return code
+
+
+def _watch_the_disk(path: Path, tmp: Path, done: threading.Event, every_s: float) -> None:
+    """End the process with an error naming ``path`` when its disk is full and the file stops growing: rerun
+    (0.41) then never returns from opening the file (``save``, which writes the dashboard) nor from a flush, and
+    neither can be interrupted. The temporary file ``tmp`` goes first; the run reports the error."""
+    size, full_checks = -1, 0
+    while not done.wait(every_s):
+        try:
+            full = os.statvfs(path.parent).f_bavail == 0
+            now = os.path.getsize(tmp)
+        except OSError:
+            full, now = False, size
+        full_checks = full_checks + 1 if full and now == size else 0
+        size = now
+        if full_checks >= 2:
+            with _ANSWER:
+                if done.is_set():
+                    return
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
+                print(json.dumps({"error": f"cannot write {path}: {os.strerror(errno.ENOSPC)}"}), flush=True)
+                os._exit(1)
 
 
 if __name__ == "__main__":

@@ -719,4 +719,7 @@ def _child(config: dict[str, Any]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_child(json.loads(sys.argv[1])))
+    code = _child(json.loads(sys.argv[1]))
+    # every file is closed (or given up on) and the answer said: end without the interpreter's teardown, in
+    # which a recording stream rerun could not flush (a full disk) would wait forever
+    os._exit(code)
