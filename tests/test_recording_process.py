@@ -13,6 +13,7 @@ from rerun.chunk import RrdReader
 
 from hil.errors import OutputError
 from hil.outputs import recording_process
+from hil.outputs.files import temporary_name
 from hil.outputs.recorder import RRD_END
 from hil.outputs.recording_process import RecordingProcess
 from hil.rig.master import run_scenario
@@ -53,7 +54,7 @@ def test_the_process_writes_the_recording_the_run_would_write_itself(fmu_path, t
     assert proc is not None
     by_process = _run(tmp_path, "process", fmu_path, proc)
     assert proc._answer is not None and b"written" in proc._answer[0]  # the process wrote it
-    in_process = _run(tmp_path, "in-process", fmu_path)  # this process has rerun: it writes the recording itself
+    in_process = _run(tmp_path, "in-process", fmu_path)  # without a process the run writes it itself
     assert (by_process.out_dir / "trace.csv").read_bytes() == (in_process.out_dir / "trace.csv").read_bytes()
     a, b = _views(by_process.out_dir / "recording.rrd"), _views(in_process.out_dir / "recording.rrd")
     assert len(a) == 13 and all(any(k.endswith("PlotLegend:corner") for k in v) for n, v in a.items()
@@ -124,3 +125,23 @@ def test_a_full_disk_is_an_error_naming_the_recording_not_a_hang(fmu_path, tmp_p
             assert os.listdir(disk) == []
     finally:
         subprocess.run(["umount", str(disk)], check=False)
+
+
+def test_a_process_killed_while_it_writes_leaves_no_temporary_file(tmp_path):
+    proc = RecordingProcess.start()
+    assert proc is not None
+    target = tmp_path / "recording.rrd"
+    assert proc.hand_over(target, {"t": pa.array([0.0]).to_numpy()}, _inputs(), pole_length=1.0, recording_name="x")
+    proc._proc.kill()  # mid-write, as an OOM kill would: its write_atomic temporary file stays behind
+    proc._proc.wait()
+    temporary_name(target, proc._proc.pid).write_bytes(b"half a recording")
+    assert proc.finish() is False  # no answer: the run writes the recording itself
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_series_that_cannot_be_packed_are_left_to_the_run(tmp_path):
+    proc = RecordingProcess.start()
+    assert proc is not None
+    assert not proc.hand_over(tmp_path / "recording.rrd", {"t": lambda: 0.0}, _inputs(), pole_length=1.0,
+                              recording_name="x")
+    assert proc._proc.poll() is not None  # ended

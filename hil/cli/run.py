@@ -77,6 +77,8 @@ def _run(args: argparse.Namespace, recording: RecordingProcess | None) -> int:
     scenario = load_scenario(args.scenario, args.overrides)  # validated before anything runs
     out = args.out or Path("logs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
     if scenario["run.mode"] == "realtime" and scenario["controller.firmware"].startswith("qemu-"):
+        if recording is not None:
+            recording.cancel()  # the target's run writes its files itself
         return _run_realtime_pil(args, scenario, out)
     from hil.outputs import rundir as outputs  # the rig: see the note at the top
     from hil.rig.master import run_scenario

@@ -47,8 +47,9 @@ def create_new(path: Path) -> None:
         os.close(os.open(path, _NEW, 0o644))
 
 
-def temporary_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+def temporary_name(path: Path, pid: int | None = None) -> Path:
+    """The name :func:`write_atomic` writes ``path`` under in process ``pid`` (default: this one)."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid() if pid is None else pid}")
 
 
 def fsync_file(path: Path) -> None:

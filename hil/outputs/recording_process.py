@@ -3,7 +3,8 @@
 Importing rerun and encoding the recording were most of a default run's time besides its loop: 0.35 s for the
 import, 0.3 s for pandas (below) and a quarter of a second for the dashboard and the columns, on this project's
 machine (docs/ARCHITECTURE.md, "Start-up"). A lockstep run that writes a recording starts this process first
-(:meth:`RecordingProcess.start`; ``cartpole-hil run`` does so before it imports the rig). The process imports
+(:meth:`RecordingProcess.start`; ``cartpole-hil run`` does so before it imports the rig, and only it: a sweep
+worker or a program calling ``run_scenario`` writes its recordings itself). The process imports
 rerun while the run loads its plant and runs its loop, and is handed the run's series when the loop ends, as
 one pickle through its stdin (:meth:`RecordingProcess.hand_over`). The run's process meanwhile writes trace.csv
 and the DBC; it then waits for the recording (:meth:`RecordingProcess.finish`) and writes metrics.json last, as
@@ -22,7 +23,8 @@ When things go wrong nothing is lost:
 - An error writing the file (a full disk) comes back as one OutputError naming recording.rrd.
 - If the process cannot be started, or ends without an answer (killed, crashed), the run writes the recording
   itself (:meth:`RecordingProcess.finish` returns False).
-- If the run's process dies first, this one reads the end of its stdin and exits without writing.
+- If the run's process dies before it hands the series over, this one reads the end of its stdin and exits
+  without writing; after that it finishes the recording and ends.
 """
 from __future__ import annotations
 
@@ -40,6 +42,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from hil.errors import OutputError
+from hil.outputs.files import temporary_name
 
 #: How long :meth:`RecordingProcess.finish` waits for the recording before it gives up on it, s (an hour's run
 #: takes about half a minute; a full disk is answered within a second, by the process's watcher).
@@ -62,7 +65,8 @@ class RecordingProcess:
         its recording itself)."""
         try:
             # stderr is the run's: a warning of rerun's reaches the user as it would from the run itself
-            proc = subprocess.Popen([sys.executable, "-m", "hil.outputs.recording_process"],
+            # -P: the current folder is not put first on sys.path (PYTHONPATH names this code's)
+            proc = subprocess.Popen([sys.executable, "-P", "-m", "hil.outputs.recording_process"],
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
                                     env={**os.environ, "PYTHONPATH": _import_path()})
         except OSError:
@@ -70,18 +74,25 @@ class RecordingProcess:
         return cls(proc)
 
     def hand_over(self, path: Path, arrays: Mapping[str, Any], buffers: Any, *, pole_length: float,
-                  recording_name: str) -> None:
-        """Send the run's series and start writing ``path``; returns at once (a thread feeds the pipe)."""
+                  recording_name: str) -> bool:
+        """Send the run's series and start writing ``path``; returns at once (a thread feeds the pipe). False,
+        with the process ended, when the series cannot be packed (no memory for the copy): the caller then
+        writes the recording itself."""
         inputs = types.SimpleNamespace(frame_t=buffers.frame_t, frame_latency=buffers.frame_latency,
                                        can_error_history=buffers.can_error_history,
                                        secoc_bursts=list(buffers.secoc_bursts or ()))
-        payload = pickle.dumps({"path": str(path), "arrays": dict(arrays), "buffers": inputs,
-                                "pole_length": float(pole_length), "recording_name": recording_name},
-                               protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            payload = pickle.dumps({"path": str(path), "arrays": dict(arrays), "buffers": inputs,
+                                    "pole_length": float(pole_length), "recording_name": recording_name},
+                                   protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # MemoryError, or an object pickle cannot take: the run has the series either way
+            self.cancel()
+            return False
         self._path = Path(path)
         self._thread = threading.Thread(target=self._talk, args=(payload,), name="cartpole-hil-recording",
                                         daemon=True)
         self._thread.start()
+        return True
 
     def _talk(self, payload: bytes) -> None:
         try:
@@ -103,24 +114,28 @@ class RecordingProcess:
             self.cancel()
             raise OutputError(f"cannot write {self._path}: the recording process did not finish it within "
                               f"{FINISH_TIMEOUT_S:g} s")
-        if self._answer is None:
-            self.cancel()
-            return False
-        answer = _last_json(self._answer[0])
+        answer = _last_json(self._answer[0]) if self._answer is not None else {}
         if answer.get("written"):
             return True
+        self.cancel()  # ended or ending: what it left of the file goes
         if "error" in answer:
             raise OutputError(answer["error"])
         return False  # killed or crashed before it answered (what it said is on the run's stderr)
 
     def cancel(self) -> None:
-        """End the process without a recording (the run wrote none, or writes it itself); safe to call twice."""
+        """End the process without a recording (the run wrote none, or writes it itself), and remove what it
+        left of the file; safe to call twice, and after :meth:`finish`."""
         if self._proc.poll() is None:
             self._proc.kill()
         try:
             self._proc.communicate(timeout=10.0)
         except (OSError, ValueError, subprocess.TimeoutExpired):
             pass
+        if self._path is not None:  # killed or crashed while it wrote: its temporary file (write_atomic's)
+            try:
+                os.unlink(temporary_name(self._path, self._proc.pid))
+            except OSError:
+                pass
 
 
 def _import_path() -> str:
@@ -163,8 +178,7 @@ def _child() -> int:
 
     # the process's own: `cartpole-hil run --help` imports this module (for the class above), and numpy with it
     # would double that command's time
-    from hil.outputs.files import temporary_name
-    from hil.outputs.recorder import FLUSH_SLICE_S, write_recording
+    from hil.outputs.recorder import FLUSH_SLICE_S, disk_full, write_recording
 
     try:
         job = pickle.load(sys.stdin.buffer)
@@ -172,7 +186,7 @@ def _child() -> int:
         return 0
     path = Path(job["path"])
     done = threading.Event()
-    threading.Thread(target=_watch_the_disk, args=(path, temporary_name(path), done, FLUSH_SLICE_S),
+    threading.Thread(target=_watch_the_disk, args=(path, temporary_name(path), done, FLUSH_SLICE_S, disk_full),
                      name="cartpole-hil-disk", daemon=True).start()
     try:
         write_recording(path, job["arrays"], job["buffers"], pole_length=job["pole_length"],
@@ -182,18 +196,25 @@ def _child() -> int:
         answer, code = {"error": str(exc)}, 1
     with _ANSWER:  # one answer: this one, or the watcher's
         done.set()
-        print(json.dumps(answer), flush=True)
+        _say(answer)
     return code
 
 
-def _watch_the_disk(path: Path, tmp: Path, done: threading.Event, every_s: float) -> None:
+def _say(answer: dict[str, Any]) -> None:
+    try:
+        print(json.dumps(answer), flush=True)
+    except OSError:  # the run's process is gone (a closed pipe): nobody to tell
+        pass
+
+
+def _watch_the_disk(path: Path, tmp: Path, done: threading.Event, every_s: float, disk_full: Any) -> None:
     """End the process with an error naming ``path`` when its disk is full and the file stops growing: rerun
     (0.41) then never returns from opening the file (``save``, which writes the dashboard) nor from a flush, and
     neither can be interrupted. The temporary file ``tmp`` goes first; the run reports the error."""
     size, full_checks = -1, 0
     while not done.wait(every_s):
         try:
-            full = os.statvfs(path.parent).f_bavail == 0
+            full = disk_full(path.parent)
             now = os.path.getsize(tmp)
         except OSError:
             full, now = False, size
@@ -201,13 +222,13 @@ def _watch_the_disk(path: Path, tmp: Path, done: threading.Event, every_s: float
         size = now
         if full_checks >= 2:
             with _ANSWER:
-                if done.is_set():
+                if done.is_set() or not os.path.exists(tmp):  # finished meanwhile (renamed): its answer comes
                     return
                 try:
                     os.unlink(tmp)
                 except OSError:
                     pass
-                print(json.dumps({"error": f"cannot write {path}: {os.strerror(errno.ENOSPC)}"}), flush=True)
+                _say({"error": f"cannot write {path}: {os.strerror(errno.ENOSPC)}"})
                 os._exit(1)
 
 

@@ -308,9 +308,9 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
     written = [out_dir / "scenario.toml"]
     rrd = out_dir / "recording.rrd"
     recording = record and sc["record.rerun"] and not streamed
-    handed = recording and recording_process is not None
-    if handed:  # first: it writes the recording while the files below are written
-        recording_process.hand_over(rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
+    # first: it writes the recording while the files below are written
+    handed = recording and recording_process is not None and recording_process.hand_over(
+        rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
     try:
         written += _log_and_trace(out_dir, sc, arrays, record=record, streamed=streamed)
     except BaseException:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -143,10 +142,11 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     """Run a scenario and, with ``out_dir``, write its recording, CAN log, trace, metrics and scenario.
 
     ``plant``: an open ``FmuPlant`` to reuse (reset to the scenario's parameters and start, left open), as a
-    sweep worker does; by default the run loads its own from ``fmu_path``. ``recording_process``: one started
-    earlier (``cartpole-hil run`` starts it before it imports the rig); by default a lockstep run that writes a
-    recording starts its own here (hil.outputs.recording_process) unless this process has imported rerun
-    already. Either is ended when the run returns.
+    sweep worker does; by default the run loads its own from ``fmu_path``. ``recording_process``: started
+    earlier (``cartpole-hil run`` starts it before it imports the rig, hil.outputs.recording_process), it writes
+    a lockstep run's recording beside it; ended when the run returns. Without one the run writes the recording
+    itself, as a sweep worker and a program that calls this do (a second interpreter pays only where start-up
+    is what a user waits for).
 
     Returns when the run completes or is interrupted (Ctrl-C): in both cases the files are complete and
     readable, and ``RunResult.interrupted`` says which.
@@ -155,10 +155,6 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, record: boo
     if not wanted and recording_process is not None:
         recording_process.cancel()
         recording_process = None
-    elif wanted and recording_process is None and "rerun" not in sys.modules:
-        # first: it imports rerun while the rig is built and run; a process that has rerun already (a sweep
-        # worker, a test session) writes the recording itself, which costs less than a second interpreter
-        recording_process = RecordingProcess.start()
     try:
         return _run_scenario(scenario, out_dir, record=record, progress=progress, fmu_path=fmu_path, plant=plant,
                              recording_process=recording_process)
