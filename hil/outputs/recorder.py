@@ -367,7 +367,7 @@ def check_rrd_complete(path: Path) -> None:
         f.seek(max(0, size - len(RRD_END) - 4))
         tail = f.read()
     if not tail.startswith(RRD_END):
-        full = os.statvfs(path).f_bavail == 0
+        full = disk_full(path)
         raise OSError(errno.ENOSPC if full else errno.EIO,
                       os.strerror(errno.ENOSPC) if full else "rerun could not finish the recording")
 
@@ -426,7 +426,7 @@ def flush_recording(rec: Any, path: Path) -> None:
         except RuntimeError:  # not finished within the slice
             pass
         try:
-            full = os.statvfs(path).f_bavail == 0
+            full = disk_full(path)
             now = os.path.getsize(path)
         except OSError:
             full, now = False, size
@@ -436,6 +436,12 @@ def flush_recording(rec: Any, path: Path) -> None:
             size, since = now, time.monotonic()
         elif time.monotonic() - since > FLUSH_STALL_S:
             raise OSError(errno.EIO, f"rerun wrote nothing to the recording for {FLUSH_STALL_S:g} s")
+
+
+def disk_full(path: Path) -> bool:
+    """No block left for this process on ``path``'s file system (root may also use the reserved ones)."""
+    st = os.statvfs(path)
+    return (st.f_bfree if hasattr(os, "geteuid") and os.geteuid() == 0 else st.f_bavail) == 0
 
 
 def _close(rec: Any, path: Path) -> None:

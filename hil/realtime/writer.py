@@ -164,7 +164,8 @@ class LogWriterProcess:
             self.setup["pipe_bytes"] = fcntl.fcntl(self._fd, getattr(fcntl, "F_GETPIPE_SZ", 1032))
             os.set_blocking(self._fd, False)
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "hil.realtime.writer", json.dumps(config)],
+                # -P: the current folder is not put first on sys.path (PYTHONPATH names this code's)
+                [sys.executable, "-P", "-m", "hil.realtime.writer", json.dumps(config)],
                 stdin=rfd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
                 env={**os.environ, "PYTHONPATH": _import_path()})
         except BaseException:
