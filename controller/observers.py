@@ -22,6 +22,7 @@ import importlib.metadata
 import json
 import math
 import os
+import platform
 from typing import Sequence
 
 import numpy as np
@@ -92,13 +93,17 @@ def _flat(*arrays: np.ndarray) -> tuple[float, ...]:
 
 
 def _source_key() -> str:
-    """What the coefficients depend on besides their arguments: this module's code and scipy's version."""
-    try:
-        scipy_version = importlib.metadata.version("scipy")
-    except importlib.metadata.PackageNotFoundError:
-        scipy_version = "-"
+    """What the coefficients depend on besides their arguments: this module's code, scipy's and numpy's
+    versions and the machine (a cache shared between machines must not hand one's doubles to another)."""
+    versions = []
+    for name in ("scipy", "numpy"):
+        try:
+            versions.append(f"{name}={importlib.metadata.version(name)}")
+        except importlib.metadata.PackageNotFoundError:
+            versions.append(f"{name}=-")
     with open(__file__, "rb") as f:
-        return hashlib.sha256(f.read() + b"\0scipy=" + scipy_version.encode()).hexdigest()
+        code = f.read()
+    return hashlib.sha256(code + "\0".join(["", *versions, platform.machine(), platform.node()]).encode()).hexdigest()
 
 
 def _cached(kind: str, period_s: float, eps: float, coeffs: tuple[float, ...], n: int, compute) -> tuple[float, ...]:
