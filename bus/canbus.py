@@ -64,7 +64,9 @@ def keep_on_host(bus: Any, group: str) -> None:
     frames a second through the device doubled the steal on the loop's CPU and made 5.9 % of its ticks late
     against 2.8 % without them, while a process waking on the same schedule without sending, or a CPU hog, made
     no difference; on the loopback interface a real-time run over udp_multicast was 0.2 % late with or without
-    the restbus. There no frame reaches the device, and no other machine hears the rig's bus or sends to it.
+    the restbus. There no frame reaches the device and no other machine hears the rig's bus; another machine's
+    frames to the group reach it only while a process here has joined the group on the network (Linux passes a
+    group's datagrams to every socket bound to the port, IP_MULTICAST_ALL), as a ``network`` bus does.
     Raises BusError naming the group for an IPv6 group (the loopback interface carries no IPv6 multicast) or
     when the kernel refuses.
     """
@@ -81,7 +83,7 @@ def keep_on_host(bus: Any, group: str) -> None:
         except OSError as exc:
             if exc.errno != errno.EADDRINUSE:
                 raise
-            return  # python-can's join already chose the loopback interface (a machine without a network)
+            return  # python-can's join already chose the loopback interface (the group routed through it)
         # python-can's join, on the default route's interface
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, packed + struct.pack("@I", socket.INADDR_ANY))
     except OSError as exc:

@@ -171,8 +171,10 @@ class _Node:
         interface, channel, _, options = bus_args(self.sc)
         where = f"bus.interface '{interface}' channel '{channel}'" + (
             f" port {options['port']}" if "port" in options else "")
+        scope = (" and on this machine: bus.multicast_scope 'host'; a side on another machine needs 'network' on "
+                 "both" if options.get("multicast_scope") == "host" else "")
         raise HilError(f"{self.side} node: no valid {what} within run.wait_s = {self.sc['run.wait_s']:g} s on "
-                       f"{where} (is the other side running on the same bus?)")
+                       f"{where} (is the other side running on the same bus{scope}?)")
 
     def close_log(self, secoc_bursts: list[tuple[float, int]] | None = None) -> int:
         """Stop the writer process (the recording finished with the SecOC bursts), then read its streams back;
