@@ -15,6 +15,8 @@ docs/ARCHITECTURE.md, "Start-up".
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import os
 import statistics
 import subprocess
 import sys
@@ -31,6 +33,11 @@ HELP_TARGET_S = 0.4
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=5, help="alternating rounds; medians are reported (5)")
+
+
+def run_module_file() -> str:
+    """The source of the `run` command's module, whose compiled cache tells whether modules are cached."""
+    return str(Path(__file__).resolve().parents[1] / "cli" / "run.py")
 
 
 def _timed(cmd: list[str]) -> float:
@@ -70,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     for name, v in times.items():
         print(f"{name:13s} median {med[name] * 1e3:7.0f} ms   (min {min(v) * 1e3:.0f}, max {max(v) * 1e3:.0f}, "
               f"{len(v)} rounds)")
+    if not os.path.exists(importlib.util.cache_from_source(run_module_file())):
+        print("note: the project's modules have no compiled cache (PYTHONDONTWRITEBYTECODE was set), so every "
+              "process above compiled them again (about 0.13 s of each run here); unset it and run once to "
+              "measure what an installed rig does")
     ratio = med["run"] / med["simulate_fmu"]
     print(f"run / simulate_fmu: {ratio:.2f} x (target <= {RUN_RATIO_TARGET:g})   "
           f"run --help: {med['run --help'] * 1e3:.0f} ms, bench --help: {med['bench --help'] * 1e3:.0f} ms "
