@@ -58,6 +58,7 @@ class RecordingProcess:
         self._answer: tuple[bytes, Any] | None = None
         self._timed_out = False
         self._path: Path | None = None
+        self._trace: Path | None = None
 
     @classmethod
     def start(cls) -> "RecordingProcess | None":
@@ -74,21 +75,22 @@ class RecordingProcess:
         return cls(proc)
 
     def hand_over(self, path: Path, arrays: Mapping[str, Any], buffers: Any, *, pole_length: float,
-                  recording_name: str) -> bool:
-        """Send the run's series and start writing ``path``; returns at once (a thread feeds the pipe). False,
-        with the process ended, when the series cannot be packed (no memory for the copy): the caller then
-        writes the recording itself."""
+                  recording_name: str, trace: Path | None = None) -> bool:
+        """Send the run's series and start writing ``path`` (and, with ``trace``, trace.csv there, on a thread
+        beside the recording); returns at once (a thread feeds the pipe). False, with the process ended, when
+        the series cannot be packed (no memory for the copy): the caller then writes both itself."""
         inputs = types.SimpleNamespace(frame_t=buffers.frame_t, frame_latency=buffers.frame_latency,
                                        can_error_history=buffers.can_error_history,
                                        secoc_bursts=list(buffers.secoc_bursts or ()))
         try:
             payload = pickle.dumps({"path": str(path), "arrays": dict(arrays), "buffers": inputs,
-                                    "pole_length": float(pole_length), "recording_name": recording_name},
+                                    "pole_length": float(pole_length), "recording_name": recording_name,
+                                    "trace": None if trace is None else str(trace)},
                                    protocol=pickle.HIGHEST_PROTOCOL)
         except Exception:  # MemoryError, or an object pickle cannot take: the run has the series either way
             self.cancel()
             return False
-        self._path = Path(path)
+        self._path, self._trace = Path(path), None if trace is None else Path(trace)
         self._thread = threading.Thread(target=self._talk, args=(payload,), name="cartpole-hil-recording",
                                         daemon=True)
         self._thread.start()
@@ -131,11 +133,12 @@ class RecordingProcess:
             self._proc.communicate(timeout=10.0)
         except (OSError, ValueError, subprocess.TimeoutExpired):
             pass
-        if self._path is not None:  # killed or crashed while it wrote: its temporary file (write_atomic's)
-            try:
-                os.unlink(temporary_name(self._path, self._proc.pid))
-            except OSError:
-                pass
+        for path in (self._path, self._trace):  # killed or crashed while it wrote: write_atomic's temporary file
+            if path is not None:
+                try:
+                    os.unlink(temporary_name(path, self._proc.pid))
+                except OSError:
+                    pass
 
 
 def _import_path() -> str:
@@ -170,7 +173,7 @@ class _NoPandas(importlib.abc.MetaPathFinder):
 
 
 def _child() -> int:
-    """The process: rerun imported, then one pickle read from stdin and its recording written."""
+    """The process: rerun imported, then one pickle read from stdin and its recording (and trace.csv) written."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     sys.meta_path.insert(0, _NoPandas())  # pyarrow: no pandas here (the module's docstring says why)
@@ -178,7 +181,8 @@ def _child() -> int:
 
     # the process's own: `cartpole-hil run --help` imports this module (for the class above), and numpy with it
     # would double that command's time
-    from hil.outputs.recorder import FLUSH_SLICE_S, disk_full, write_recording
+    from hil.outputs.files import write_atomic
+    from hil.outputs.recorder import FLUSH_SLICE_S, disk_full, write_recording, write_trace
 
     try:
         job = pickle.load(sys.stdin.buffer)
@@ -188,12 +192,27 @@ def _child() -> int:
     done = threading.Event()
     threading.Thread(target=_watch_the_disk, args=(path, temporary_name(path), done, FLUSH_SLICE_S, disk_full),
                      name="cartpole-hil-disk", daemon=True).start()
+    trace_error: list[str] = []
+    tracer = None
+    if job.get("trace"):  # pyarrow's CSV writer and rerun's encoder both release the interpreter: two CPUs
+        def trace() -> None:
+            try:
+                write_atomic(Path(job["trace"]), lambda tmp: write_trace(tmp, job["arrays"]))
+            except OutputError as exc:
+                trace_error.append(str(exc))
+
+        tracer = threading.Thread(target=trace, name="cartpole-hil-trace")
+        tracer.start()
     try:
         write_recording(path, job["arrays"], job["buffers"], pole_length=job["pole_length"],
                         recording_name=job["recording_name"])
         answer, code = {"written": str(path)}, 0
     except OutputError as exc:
         answer, code = {"error": str(exc)}, 1
+    if tracer is not None:
+        tracer.join()
+        if trace_error:  # trace.csv's error first, as a run writing both itself reports it
+            answer, code = {"error": trace_error[0]}, 1
     with _ANSWER:  # one answer: this one, or the watcher's
         done.set()
         _say(answer)

@@ -299,8 +299,8 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
               recording_process: RecordingProcess | None = None) -> list[Path]:
     """Write the run's files after its CAN log was closed, each atomically, metrics.json last; ``streamed``:
     trace.csv and recording.rrd were written while the run went (:func:`open_realtime_writer`), and are only
-    made durable here. ``recording_process``: started with the run, it writes recording.rrd while this writes
-    the other files (hil.outputs.recording_process); where it gives no answer, the recording is written here.
+    made durable here. ``recording_process``: started with the run, it writes recording.rrd and trace.csv while
+    this writes the other files (hil.outputs.recording_process); where it gives no answer, both are written here.
 
     Call it with the terminating signals held (hil.rig.signals.deferred). Raises OutputError naming the file.
     """
@@ -308,19 +308,24 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
     written = [out_dir / "scenario.toml"]
     rrd = out_dir / "recording.rrd"
     recording = record and sc["record.rerun"] and not streamed
-    # first: it writes the recording while the files below are written
+    trace = out_dir / "trace.csv" if sc["record.trace"] and not streamed else None
+    # first: it writes the recording and trace.csv while the files below are written
     handed = recording and recording_process is not None and recording_process.hand_over(
-        rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
+        rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name, trace=trace)
     try:
-        written += _log_and_trace(out_dir, sc, arrays, record=record, streamed=streamed)
+        written += _log_and_trace(out_dir, sc, arrays, record=record, streamed=streamed, trace=not handed)
     except BaseException:
         if handed:  # the recording is finished all the same; the first error is the one reported
             with contextlib.suppress(Exception):
                 recording_process.finish()
         raise
     if recording:
-        if not (handed and recording_process.finish()):
+        if not (handed and recording_process.finish()):  # where it gave no answer, both are written here
+            if trace is not None and handed:
+                written.append(files.write_atomic(trace, lambda tmp: write_trace(tmp, arrays)))
             write_recording(rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
+        elif trace is not None:
+            written.append(trace)
         written.append(rrd)
     written.append(files.write_atomic(out_dir / "metrics.json", lambda tmp: write_metrics(tmp, metrics)))
     files.fsync_dir(out_dir)
@@ -328,8 +333,9 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
 
 
 def _log_and_trace(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], *, record: bool,
-                   streamed: bool) -> list[Path]:
-    """The CAN log made durable and its DBC, and trace.csv (written here, or made durable when ``streamed``)."""
+                   streamed: bool, trace: bool = True) -> list[Path]:
+    """The CAN log made durable and its DBC, and trace.csv (written here, or made durable when ``streamed``;
+    not with ``trace`` False, when the recording process writes it)."""
     # here, not at the top: `cartpole-hil run --help` imports this module, and these bring the codec and
     # cantools (a tenth of a second); a run has them loaded by now
     from bus.codec import write_effective_dbc
@@ -351,6 +357,6 @@ def _log_and_trace(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray]
                 with files.naming(out_dir / name):
                     files.fsync_file(out_dir / name)
                 written.append(out_dir / name)
-    elif sc["record.trace"]:
+    elif sc["record.trace"] and trace:
         written.append(files.write_atomic(out_dir / "trace.csv", lambda tmp: write_trace(tmp, arrays)))
     return written
