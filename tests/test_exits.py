@@ -16,9 +16,9 @@ import can
 import pytest
 
 from hil.errors import ConfigError, OutputError
-from hil.outputs import files
+from hil.outputs import files, recorder
 from hil.outputs import rundir as outputs
-from hil.outputs.recorder import read_trace
+from hil.outputs.recorder import RRD_END, read_trace
 from hil.rig import signals
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
@@ -46,7 +46,7 @@ def assert_complete_run(out: Path, *, rerun: bool = True) -> dict:
     load_scenario(out / "scenario.toml")
     if rerun:
         tail = (out / "recording.rrd").read_bytes()[-12:]
-        assert tail[:8] == outputs.RRD_END
+        assert tail[:8] == RRD_END
     return metrics
 
 
@@ -130,7 +130,7 @@ def test_an_io_error_names_the_file_and_leaves_no_metrics(fmu_path, tmp_path, mo
         Path(path).write_text("t,x\n0,")  # part of it made it to the disk
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(outputs, "write_trace", full_disk)
+    monkeypatch.setattr(recorder, "write_trace", full_disk)  # as write_trace_file calls it
     out = tmp_path / "run"
     with pytest.raises(OutputError, match=r"trace\.csv: No space left on device"):
         run_scenario(_short(), out, fmu_path=fmu_path)

@@ -87,6 +87,11 @@ def write_trace(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
         write_trace_rows(f, arrays)
 
 
+def write_trace_file(path: Path, arrays: Mapping[str, np.ndarray]) -> Path:
+    """trace.csv (:func:`write_trace`) written atomically; OutputError naming it."""
+    return files.write_atomic(path, lambda tmp: write_trace(tmp, arrays))
+
+
 TRACE_HEADER = (",".join(TRACE_COLUMNS) + "\n").encode()
 
 

@@ -22,7 +22,7 @@ from bus.errors import BusError
 from controller.metrics import is_stabilized, overshoot, settling_time, undershoot
 from hil.errors import ConfigError, OutputError
 from hil.outputs import files
-from hil.outputs.recorder import RRD_END, RunBuffers, write_metrics, write_recording, write_trace
+from hil.outputs.recorder import RunBuffers, write_metrics, write_recording, write_trace_file
 from hil.outputs.recording_process import RecordingProcess
 from hil.realtime import rt
 from hil.realtime.writer import LogWriterProcess
@@ -322,7 +322,7 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
     if recording:
         if not (handed and recording_process.finish()):  # where it gave no answer, both are written here
             if trace is not None and handed:
-                written.append(files.write_atomic(trace, lambda tmp: write_trace(tmp, arrays)))
+                written.append(write_trace_file(trace, arrays))
             write_recording(rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
         elif trace is not None:
             written.append(trace)
@@ -358,5 +358,5 @@ def _log_and_trace(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray]
                     files.fsync_file(out_dir / name)
                 written.append(out_dir / name)
     elif sc["record.trace"] and trace:
-        written.append(files.write_atomic(out_dir / "trace.csv", lambda tmp: write_trace(tmp, arrays)))
+        written.append(write_trace_file(out_dir / "trace.csv", arrays))
     return written
