@@ -101,7 +101,7 @@ def test_pyarrow_in_the_process_converts_lists_without_importing_pandas():
             "import pyarrow as pa; a = pa.array([2, 1], type=pa.uint8()); "
             "print(a.to_pylist(), 'pandas' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={**os.environ, "PYTHONPATH": recording_process._import_path()}).stdout
+                         env={**os.environ, "PYTHONPATH": recording_process.child_pythonpath()}).stdout
     assert out.split() == ["[2,", "1]", "False"]
 
 

@@ -69,7 +69,7 @@ class RecordingProcess:
             # -P: the current folder is not put first on sys.path (PYTHONPATH names this code's)
             proc = subprocess.Popen([sys.executable, "-P", "-m", "hil.outputs.recording_process"],
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
-                                    env={**os.environ, "PYTHONPATH": _import_path()})
+                                    env={**os.environ, "PYTHONPATH": child_pythonpath()})
         except OSError:
             return None
         return cls(proc)
@@ -141,8 +141,9 @@ class RecordingProcess:
                     pass
 
 
-def _import_path() -> str:
-    """PYTHONPATH for the process: the folder this package is imported from first, so that it runs this code."""
+def child_pythonpath() -> str:
+    """PYTHONPATH for a child process of the project (this one, hil.realtime.writer's): the folder this package
+    is imported from first, so that it runs this code."""
     root = str(Path(__file__).resolve().parents[2])
     rest = os.environ.get("PYTHONPATH", "")
     return root + (os.pathsep + rest if rest else "")
@@ -181,8 +182,7 @@ def _child() -> int:
 
     # the process's own: `cartpole-hil run --help` imports this module (for the class above), and numpy with it
     # would double that command's time
-    from hil.outputs.files import write_atomic
-    from hil.outputs.recorder import FLUSH_SLICE_S, disk_full, write_recording, write_trace
+    from hil.outputs.recorder import FLUSH_SLICE_S, disk_full, write_recording, write_trace_file
 
     try:
         job = pickle.load(sys.stdin.buffer)
@@ -197,7 +197,7 @@ def _child() -> int:
     if job.get("trace"):  # pyarrow's CSV writer and rerun's encoder both release the interpreter: two CPUs
         def trace() -> None:
             try:
-                write_atomic(Path(job["trace"]), lambda tmp: write_trace(tmp, job["arrays"]))
+                write_trace_file(Path(job["trace"]), job["arrays"])
             except OutputError as exc:
                 trace_error.append(str(exc))
 

@@ -69,6 +69,7 @@ from bus.canlog import CanLogWriter  # noqa: E402
 from bus.errors import BusError  # noqa: E402
 from hil.errors import OutputError  # noqa: E402
 from hil.outputs import files  # noqa: E402
+from hil.outputs.recording_process import child_pythonpath  # noqa: E402
 
 #: The pipe's capacity asked of the kernel (F_SETPIPE_SZ): about 10 s of the rig's CAN traffic at 1 kHz.
 PIPE_BYTES = 1 << 20
@@ -167,7 +168,7 @@ class LogWriterProcess:
                 # -P: the current folder is not put first on sys.path (PYTHONPATH names this code's)
                 [sys.executable, "-P", "-m", "hil.realtime.writer", json.dumps(config)],
                 stdin=rfd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
-                env={**os.environ, "PYTHONPATH": _import_path()})
+                env={**os.environ, "PYTHONPATH": child_pythonpath()})
         except BaseException:
             os.close(self._fd)
             self.remove_spool()
@@ -395,13 +396,6 @@ class RowStream(Stream):
 
     def append(self, row: tuple[float, ...]) -> None:  # type: ignore[override]
         self.extend(row)
-
-
-def _import_path() -> str:
-    """PYTHONPATH for the child: the folder this package is imported from first, so the child runs this code."""
-    root = str(Path(__file__).resolve().parents[2])
-    rest = os.environ.get("PYTHONPATH", "")
-    return root + (os.pathsep + rest if rest else "")
 
 
 def _error(exc: BaseException, path: str | None = None) -> dict[str, Any]:
