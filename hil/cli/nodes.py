@@ -12,8 +12,8 @@ import argparse
 import datetime as _dt
 from pathlib import Path
 
-from hil.cli.run import (exit_code, fmt, header, junit_path, table, target_rows, timing_rows, verdict,
-                         verdict_lines)
+from hil.cli.run import (exit_code, header, junit_path, pil_realtime_rows, table, target_rows, timing_rows,
+                         verdict, verdict_lines)
 
 # The rig (the scenario, the run folder, the nodes) is imported in _run, not here, as in hil/cli/run.py: the
 # parser (--help, a usage error) needs none of it, and it pulls in numpy, python-can, cantools and FMPy.
@@ -63,10 +63,7 @@ def _run(args: argparse.Namespace, side: str) -> int:
             rows.append(("SAFE entries", str(m["safe_entries"])))
         p = m.get("pil_realtime")
         if p:  # a processor-in-the-loop target behind the node (docs/pil.md)
-            rows += [("target ticks / lost / without a new frame",
-                      f"{p['ticks']} / {p['ticks_lost']} / {p['ticks_without_new_frame']}"),
-                     ("late or lost", f"{fmt(p['late_or_lost_fraction'] and 100 * p['late_or_lost_fraction'], ' %')}"
-                                      f" of ticks (target <= 0.1 %)"),
+            rows += [*pil_realtime_rows(p),
                      ("frames to / from the target", f"{p['frames_to_target']} / {p['frames_from_target']}")]
         print("\n".join(lines + table(rows + timing_rows(m) + target_rows(m)) + verdict_lines(outcomes)))
     print(f"wrote {out}")

@@ -182,10 +182,7 @@ def _run_realtime_pil(args: argparse.Namespace, scenario: Any, out: Path) -> int
                 ("settling time x / phi (2%)",
                  f"{fmt(m['settling_time_x_s'], ' s')} / {fmt(m['settling_time_phi_s'], ' s')}"),
                 ("EncoderAngle sent / ForceCommand received", f"{m['frames_sent']} / {m['frames_received']}"),
-                ("target ticks / lost / without a new frame",
-                 f"{p['ticks']} / {p['ticks_lost']} / {p['ticks_without_new_frame']}"),
-                ("late or lost", f"{fmt(p['late_or_lost_fraction'] and 100 * p['late_or_lost_fraction'], ' %')} "
-                                 f"of ticks (target <= 0.1 %)")]
+                *pil_realtime_rows(p)]
         tg = m["target"]
         head = (f"run {scenario.source}: law {scenario['controller.law']}, observer {scenario['controller.observer']}, "
                 f"real-time processor-in-the-loop: the target ticks on its SysTick, slcan {tg['port']}")
@@ -193,6 +190,14 @@ def _run_realtime_pil(args: argparse.Namespace, scenario: Any, out: Path) -> int
                         + table(rows + timing_rows(m) + target_rows(m)) + verdict_lines(outcomes)))
     print(f"wrote {out}")
     return 130 if res.interrupted else exit_code(outcomes)
+
+
+def pil_realtime_rows(p: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """A real-time processor-in-the-loop target's ticks (metrics.json ``pil_realtime``)."""
+    return [("target ticks / lost / without a new frame",
+             f"{p['ticks']} / {p['ticks_lost']} / {p['ticks_without_new_frame']}"),
+            ("late or lost", f"{fmt(p['late_or_lost_fraction'] and 100 * p['late_or_lost_fraction'], ' %')} "
+                             f"of ticks (target <= 0.1 %)")]
 
 
 def target_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
