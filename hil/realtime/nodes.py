@@ -40,7 +40,7 @@ from hil.outputs import rundir as outputs
 from hil.outputs.recorder import RunBuffers
 from hil.realtime import health, rt
 from hil.realtime.writer import LogWriterProcess
-from hil.rig import signals
+from hil.rig import pil, signals
 from hil.rig.disturbance import HeldSignal, white_noise_samples
 from hil.rig.scenario import Scenario
 from hil.rig.wiring import (channel_config, codec_config, make_firmware, make_ioboard, plant_params_and_start,
@@ -680,15 +680,11 @@ def _run_pil_controller_node(sc: Scenario, bus: can.BusABC, *, out_dir: Path | N
     wall = time.perf_counter() - wall0
     m, arrays = _controller_metrics(node, interrupted, started, overflows, counters,
                                     rejected=counters["frames_rejected"], safe_entries=counters["timeouts"])
-    stale = counters["e2e_status"]["nonewdata"] if counters["e2e_status"] else None
     m.update({
         "target": target,
-        "pil_realtime": {
-            "period_s": sc["controller.period_s"], "ticks": ticks, "ticks_lost": lost,
-            "ticks_without_new_frame": stale, "frames_to_target": bridge.to_target if bridge else 0,
-            "frames_from_target": bridge.from_target if bridge else 0,
-            "stop_answer_s": drain,  # over a round trip: frames still queued on the link at the end
-            "late_or_lost_fraction": ((lost + (stale or 0)) / (ticks + lost)) if ticks + lost else None},
+        "pil_realtime": pil.realtime_metrics(sc["controller.period_s"], ticks, lost, counters, drain,
+                                             frames_to_target=bridge.to_target if bridge else 0,
+                                             frames_from_target=bridge.from_target if bridge else 0),
     })
     return _controller_result(node, m, arrays, wall, report, interrupted)
 

@@ -43,6 +43,17 @@ def sil_difference(scenario: Scenario, trace: Mapping[str, np.ndarray], *, fmu_p
             "settling_time_x_s": twin.metrics["settling_time_x_s"]}
 
 
+def realtime_metrics(period_s: float, ticks: int, lost: int, counters: Mapping[str, Any], drain_s: float,
+                     **extra: Any) -> dict[str, Any]:
+    """metrics.json ``pil_realtime`` of a target that ticked on its own SysTick: its ``ticks``, the ticks it
+    ``lost``, the ticks that found no new encoder frame (its E2E ``nonewdata``, from the firmware's
+    ``counters``) and their share, and how long its STOP answer took (``drain_s``); ``extra`` keys beside."""
+    stale = counters["e2e_status"]["nonewdata"] if counters["e2e_status"] else None
+    return {"period_s": period_s, "ticks": ticks, "ticks_lost": lost, "ticks_without_new_frame": stale, **extra,
+            "stop_answer_s": drain_s,  # over a round trip: frames still queued on the link at the end
+            "late_or_lost_fraction": ((lost + (stale or 0)) / (ticks + lost)) if ticks + lost else None}
+
+
 def run_realtime(scenario: Scenario, out_dir: Path | None, *, fmu_path: Path | None = None) -> Any:
     """Real-time PIL: the target ticks on its own SysTick at controller.period_s (QEMU without -icount), the
     plant node runs on the wall clock and talks to it over the slcan link (hil.realtime.nodes.run_plant_node).
@@ -61,15 +72,11 @@ def run_realtime(scenario: Scenario, out_dir: Path | None, *, fmu_path: Path | N
         res = run_plant_node(scenario, fw.bus, out_dir=out_dir, fmu_path=fmu_path)
         ticks, lost = fw.stop_realtime()
         counters = fw.counters()
-        stale = counters["e2e_status"]["nonewdata"] if counters["e2e_status"] else None
         m = res.metrics
         m["firmware"] = counters
         m["target"] = fw.target_metrics()
-        m["pil_realtime"] = {
-            "period_s": scenario["controller.period_s"], "ticks": ticks, "ticks_lost": lost,
-            "ticks_without_new_frame": stale, "force_commands_received": m["frames_received"],
-            "stop_answer_s": fw.rt_drain_s,  # over a round trip: frames still queued on the link at the end
-            "late_or_lost_fraction": ((lost + (stale or 0)) / (ticks + lost)) if ticks + lost else None}
+        m["pil_realtime"] = realtime_metrics(scenario["controller.period_s"], ticks, lost, counters, fw.rt_drain_s,
+                                             force_commands_received=m["frames_received"])
     finally:
         fw.close()
     if out_dir is not None:
