@@ -543,12 +543,11 @@ def _restbus_listen(sc: Scenario, plan: Any) -> dict[str, Any] | None:
     if sc["bus.interface"] not in _LISTEN_INTERFACES:
         return None
     from hil.realtime.nodes import bus_args
+    from hil.rig.wiring import restbus_acceptance_filters
 
     interface, channel, bitrate, options = bus_args(sc)
-    filters = [{"can_id": m.frame_id, "can_mask": 0x1FFFFFFF if m.extended else 0x7FF, "extended": m.extended}
-               for m in plan.messages]
     return {"interface": interface, "channel": channel, "bitrate": bitrate, "options": options,
-            "filters": filters}
+            "filters": restbus_acceptance_filters(plan)}
 
 
 def _log_restbus(sc: Scenario, plan: Any, link: Any, listen: dict[str, Any] | None) -> None:

@@ -107,10 +107,20 @@ def rig_messages(sc: Scenario) -> list[tuple[str, int, int, float]]:
             ("ControllerStatus", layout.status_id, size(layout.status_dlc), status_period_s())]
 
 
+def _acceptance_filter(can_id: int, extended: bool) -> dict[str, Any]:
+    """A python-can filter that passes exactly the frames of ``can_id``."""
+    return {"can_id": can_id, "can_mask": 0x1FFFFFFF if extended else 0x7FF, "extended": extended}
+
+
 def rig_acceptance_filters(sc: Scenario) -> list[dict[str, Any]]:
     """python-can filters that pass the rig's frames only (as a node's CAN controller filters): on a bus with a
     restbus, the vehicle's traffic then does not wake the loop."""
-    return [{"can_id": can_id, "can_mask": 0x7FF, "extended": False} for _, can_id, _, _ in rig_messages(sc)]
+    return [_acceptance_filter(can_id, False) for _, can_id, _, _ in rig_messages(sc)]
+
+
+def restbus_acceptance_filters(plan: Any) -> list[dict[str, Any]]:
+    """python-can filters that pass the restbus's frames only (what the real-time writer logs of it)."""
+    return [_acceptance_filter(m.frame_id, m.extended) for m in plan.messages]
 
 
 def restbus_plan(sc: Scenario) -> Any:
