@@ -96,9 +96,19 @@ def _make_table(poly: int) -> tuple[int, ...]:
     return tuple(table)
 
 
+def _make_pairs(table: tuple[int, ...]) -> bytes:
+    """The two-byte table: entry ``h << 8 | l`` is ``table[table[h] ^ l]``. Row ``h`` is the table read at
+    ``l ^ table[h]``: the bytes ``l ^ c`` (one integer xor of 256 bytes) translated through the table, a row per
+    ``c``, so the 65,536 entries cost 256 steps (a byte-by-byte build was 4 ms of every process's start-up)."""
+    t = bytes(table)
+    ramp = int.from_bytes(bytes(range(256)), "big")
+    rows = [(ramp ^ int.from_bytes(bytes((c,)) * 256, "big")).to_bytes(256, "big").translate(t) for c in range(256)]
+    return b"".join(rows[table[h]] for h in range(256))
+
+
 _CRC8_TABLE = _make_table(0x1D)
 #: Two bytes a step: ``_CRC8_PAIRS[(crc << 8) ^ (a << 8 | b)]`` is ``_CRC8_TABLE[_CRC8_TABLE[crc ^ a] ^ b]``.
-_CRC8_PAIRS = bytes(_CRC8_TABLE[_CRC8_TABLE[i >> 8] ^ (i & 0xFF)] for i in range(1 << 16))
+_CRC8_PAIRS = _make_pairs(_CRC8_TABLE)
 #: ``k`` big-endian byte pairs.
 _WORDS = tuple(struct.Struct(">" + "H" * k) for k in range(5))
 

@@ -32,9 +32,7 @@ import os
 import stat
 from dataclasses import dataclass
 from pathlib import Path
-
-from cryptography.hazmat.primitives import cmac
-from cryptography.hazmat.primitives.ciphers import algorithms
+from typing import Any
 
 from bus.errors import ConfigError
 from bus.timing import fd_padded_length
@@ -130,6 +128,15 @@ def secured_length(authentic_length: int) -> int:
     return fd_padded_length(authentic_length + OVERHEAD_BYTES)
 
 
+def _aes_cmac(secret: bytes) -> Any:
+    """A new AES-128-CMAC context keyed with ``secret`` (cryptography's)."""
+    # here, not at the top: cryptography's import is 9 ms of every run's start-up, and only a SecOC run uses it
+    from cryptography.hazmat.primitives import cmac
+    from cryptography.hazmat.primitives.ciphers import algorithms
+
+    return cmac.CMAC(algorithms.AES(secret))
+
+
 class _Mac:
     """AES-128-CMAC over DataID | PDU | FV with the key schedule done once (a copy per MAC)."""
 
@@ -138,7 +145,7 @@ class _Mac:
     def __init__(self, key: SecOCKey, data_id: int) -> None:
         if isinstance(data_id, bool) or not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
             raise ConfigError(f"{DATA_ID_ATTRIBUTE} must be a 16-bit integer, got {data_id!r}")
-        self._copy = cmac.CMAC(algorithms.AES(key.secret())).copy
+        self._copy = _aes_cmac(key.secret()).copy
         self._prefix = data_id.to_bytes(2, "big")
 
     def truncated(self, authentic: bytes, fv: int) -> bytes:
@@ -149,7 +156,7 @@ class _Mac:
 
 def mac(key: SecOCKey, data_id: int, authentic: bytes, fv: int) -> bytes:
     """The full 16-byte AES-128-CMAC of a secured PDU (see the module docstring)."""
-    c = cmac.CMAC(algorithms.AES(key.secret()))
+    c = _aes_cmac(key.secret())
     c.update(data_id.to_bytes(2, "big") + bytes(authentic) + fv.to_bytes(4, "big"))
     return c.finalize()
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import importlib.metadata
 import json
 import math
 import os
@@ -28,7 +27,7 @@ from typing import Sequence
 import numpy as np
 
 from controller.errors import ConfigError
-from plant_fmu.toolchain import ToolchainError, cache_dir
+from plant_fmu.toolchain import ToolchainError, cache_dir, installed_version
 
 
 def hoicd_matrices(eps: float, alpha: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -92,15 +91,11 @@ def _flat(*arrays: np.ndarray) -> tuple[float, ...]:
     return tuple(float(v) for arr in arrays for v in np.asarray(arr).ravel())
 
 
+@functools.lru_cache(maxsize=1)  # the module, the versions and the machine do not change in a process
 def _source_key() -> str:
     """What the coefficients depend on besides their arguments: this module's code, scipy's and numpy's
     versions and the machine (a cache shared between machines must not hand one's doubles to another)."""
-    versions = []
-    for name in ("scipy", "numpy"):
-        try:
-            versions.append(f"{name}={importlib.metadata.version(name)}")
-        except importlib.metadata.PackageNotFoundError:
-            versions.append(f"{name}=-")
+    versions = [f"{name}={installed_version(name) or '-'}" for name in ("scipy", "numpy")]
     with open(__file__, "rb") as f:
         code = f.read()
     return hashlib.sha256(code + "\0".join(["", *versions, platform.machine(), platform.node()]).encode()).hexdigest()

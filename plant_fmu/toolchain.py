@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib.metadata
 import json
 import os
 import shlex
@@ -174,6 +175,25 @@ def cache_key(header: str, files: Iterable[Path], *, named: bool = True) -> str:
         path = Path(path)
         h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0" if named else path.read_bytes())
     return h.hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=None)
+def installed_version(name: str) -> str | None:
+    """The installed version of distribution ``name`` (None where it is not installed), for cache keys and a
+    run's provenance: ``importlib.metadata.version(name)``'s answer, read from the ``Version:`` line of the
+    distribution's metadata headers. ``version()`` parses the whole file as e-mail (with the package's long
+    description): about 1 ms a package, a third of a default run's set-up for the 17 it reads."""
+    try:
+        dist = importlib.metadata.distribution(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    text = dist.read_text("METADATA") or dist.read_text("PKG-INFO") or ""
+    for line in text.splitlines():
+        if not line:  # the end of the headers
+            break
+        if line.startswith("Version:"):
+            return line[len("Version:"):].strip()
+    return dist.version  # an unusual file: the e-mail parser's answer
 
 
 def record_path(artifact: Path) -> Path:

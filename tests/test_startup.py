@@ -3,6 +3,8 @@ imported everything). The times themselves are `cartpole-hil bench startup`'s (d
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -115,3 +117,60 @@ def test_a_program_that_imported_python_can_first_keeps_its_mf4_support():
         print("ok")
     """)
     assert out.strip() == "ok"
+
+
+def test_run_ends_without_the_teardown_and_loses_nothing(tmp_path):
+    """`cartpole-hil run` as a program ends with os._exit once its files are finished (hil.cli.main._end_process):
+    an object that the interpreter's teardown would finalise is not, while the atexit handlers still run, the
+    printed line is flushed, and every file of the run is complete (metrics.json parses, recording.rrd has its
+    footer). BLAS_THREADS is set for the program's processes where the environment lacks it, and a user's own
+    value is kept."""
+    out = tmp_path / "run"
+    code = """
+        import atexit, os, sys
+        from pathlib import Path
+        marks = Path(sys.argv[1])
+
+        class Finalised:  # what it needs is its own: the teardown clears the module's names first
+            def __init__(self, path):
+                self.path = str(path)
+
+            def __del__(self, _open=open):
+                with _open(self.path, "w") as f:
+                    f.write("ran")
+
+        keep = Finalised(marks / "teardown")
+        atexit.register(lambda: (marks / "atexit").write_text(os.environ.get("OPENBLAS_NUM_THREADS", "unset")))
+        from hil.cli.main import main
+        sys.argv = ["cartpole-hil", "run", "--quiet", "--out", sys.argv[2], "--set", "run.duration_s=0.5"]
+        sys.exit(main())
+    """
+    for env_value, expected in ((None, "1"), ("3", "3")):
+        marks = tmp_path / f"marks-{expected}"
+        marks.mkdir()
+        env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+        if env_value is not None:
+            env["OPENBLAS_NUM_THREADS"] = env_value
+        proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code), str(marks), str(out)],
+                              capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
+        assert proc.returncode == 0, proc.stderr
+        assert proc.stdout.strip() == f"wrote {out}"  # flushed before the process ended
+        assert (marks / "atexit").read_text() == expected
+        assert not (marks / "teardown").exists()  # no teardown: the object was never finalised
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["sim_time_s"] == pytest.approx(0.5)
+        assert (out / "recording.rrd").read_bytes()[-12:-4] == b"RRF2FOOT"
+        shutil.rmtree(out)
+
+
+def test_the_teardown_runs_where_a_thread_is_left():
+    """A process with a thread still running takes the normal exit (its thread may be writing): the fast exit
+    is only for a process with nothing left to do."""
+    out = _python("""
+        import threading, time, sys
+        from hil.cli import main
+        threading.Thread(target=time.sleep, args=(0.3,)).start()
+        main._end_process(0)
+        print("not ended")
+    """)
+    assert out.strip() == "not ended"

@@ -24,6 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from hil.cli import main
 from hil.errors import ConfigError
 from plant_fmu.build import build_fmu
 
@@ -40,9 +41,9 @@ def run_module_file() -> str:
     return str(Path(__file__).resolve().parents[1] / "cli" / "run.py")
 
 
-def _timed(cmd: list[str]) -> float:
+def _timed(cmd: list[str], env: dict[str, str] | None = None) -> float:
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     elapsed = time.perf_counter() - t0
     if proc.returncode != 0:
         raise ConfigError(f"bench startup: {' '.join(cmd[:4])} ... exited with {proc.returncode}: "
@@ -67,12 +68,16 @@ def run(args: argparse.Namespace) -> int:
     fmu = build_fmu()
     with tempfile.TemporaryDirectory(prefix="cartpole-bench-startup-") as tmp:
         cmds = commands(fmu, Path(tmp) / "run")
-        for cmd in cmds.values():  # warm: the FMU, the gains and the C firmware cached, the files in the page cache
-            _timed(cmd)
+        # the FMPy process in the environment this command was given, without what the program sets for its own
+        # processes (hil.cli.main.BLAS_THREADS)
+        envs = {name: None for name in cmds}
+        envs["simulate_fmu"] = {k: v for k, v in os.environ.items() if k not in main.set_by_program}
+        for name, cmd in cmds.items():  # warm: the FMU, the gains and the C firmware cached, the files in the page cache
+            _timed(cmd, envs[name])
         times: dict[str, list[float]] = {name: [] for name in cmds}
         for _ in range(args.rounds):
             for name, cmd in cmds.items():
-                times[name].append(_timed(cmd))
+                times[name].append(_timed(cmd, envs[name]))
     med = {name: statistics.median(v) for name, v in times.items()}
     for name, v in times.items():
         print(f"{name:13s} median {med[name] * 1e3:7.0f} ms   (min {min(v) * 1e3:.0f}, max {max(v) * 1e3:.0f}, "
@@ -82,7 +87,9 @@ def run(args: argparse.Namespace) -> int:
               "process above compiled them again (about 0.13 s of each run here); unset it and run once to "
               "measure what an installed rig does")
     ratio = med["run"] / med["simulate_fmu"]
-    print(f"run / simulate_fmu: {ratio:.2f} x (target <= {RUN_RATIO_TARGET:g})   "
+    paired = statistics.median(r / s for r, s in zip(times["run"], times["simulate_fmu"]))
+    print(f"run / simulate_fmu: {ratio:.2f} x (target <= {RUN_RATIO_TARGET:g}; the median of each round's own "
+          f"ratio: {paired:.2f} x)   "
           f"run --help: {med['run --help'] * 1e3:.0f} ms, bench --help: {med['bench --help'] * 1e3:.0f} ms "
           f"(target < {HELP_TARGET_S * 1e3:.0f} each)")
     return 0

@@ -13,8 +13,11 @@ and turns the project's errors into one ``error: ...`` line and an exit code, in
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
+import os
 import sys
+import threading
 from typing import NoReturn, Sequence
 
 from bus import pycan
@@ -82,8 +85,56 @@ def _selected_command(argv: Sequence[str]) -> str | None:
     return None
 
 
+#: Commands whose process ends without the interpreter's teardown once they are done (:func:`_end_process`).
+FAST_EXIT = frozenset({"run"})
+
+
+#: The program's processes (and the ones they start) run OpenBLAS with one thread unless the environment says
+#: otherwise. OpenBLAS starts a worker per CPU when numpy is imported, and each spins about 0.1 s of CPU before it
+#: sleeps; the rig's matrices are a few rows, so the workers never get work, while their spinning takes the other
+#: CPU from the process beside the run (its recording's, a node's): 0.09 s of a default run's 0.78 s on this
+#: project's 2-CPU machine (docs/ARCHITECTURE.md, "Start-up"). Results do not change: OpenBLAS runs matrices this
+#: small on one thread either way.
+BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1"}
+#: The names of :data:`BLAS_THREADS` this process set (the ones its environment did not have).
+set_by_program: list[str] = []
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The program (``argv`` None: the process exits after it) or one command called in-process."""
+    if argv is None:  # before anything imports numpy
+        for name, value in BLAS_THREADS.items():
+            if name not in os.environ:
+                os.environ[name] = value
+                set_by_program.append(name)
+    code = _command(argv)
+    if argv is None and _selected_command(sys.argv[1:]) in FAST_EXIT:
+        _end_process(code)
+    return code
+
+
+def _end_process(code: int) -> None:
+    """End the process with ``code`` now, without the interpreter's teardown, where nothing is left for it to do.
+
+    The teardown frees every module and object one by one: 60-120 ms after a default run on this project's
+    machine, a tenth of the run (docs/ARCHITECTURE.md, "Start-up"). By the time a command returns, its files
+    are closed, synced and renamed (hil.outputs.files.write_atomic). The atexit handlers run first, as at a
+    normal exit (CPython's ``atexit._run_exitfuncs``), then the standard streams are flushed. A process that
+    still has another thread or a child process, or a Python without that function, takes the normal exit."""
+    run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
+    mp = sys.modules.get("multiprocessing")
+    if run_exitfuncs is None or threading.active_count() > 1 or (mp is not None and mp.active_children()):
+        return
+    run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nobody to tell
+            pass
+    os._exit(code)
+
+
+def _command(argv: Sequence[str] | None) -> int:
     previous = signals.install()
     try:
         try:
@@ -104,8 +155,11 @@ def _main(argv: list[str]) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    pycan.import_can()  # before the command imports python-can: without asammdf (0.5 s), MF4 logs load it
     module = importlib.import_module(args._module)
+    begin = getattr(module, "begin", None)
+    if begin is not None:  # what the command starts before python-can's import (a tenth of a second)
+        begin(args)
+    pycan.import_can()  # before the command imports python-can: without asammdf (0.5 s), MF4 logs load it
     runner = getattr(module, f"run_{_ident(args._command)}", None) or module.run
     try:
         code = int(runner(args) or 0)

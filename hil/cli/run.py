@@ -44,12 +44,20 @@ def _out_dir(text: str) -> Path:
     return Path(text)
 
 
+def begin(args: argparse.Namespace) -> None:
+    """Start the recording's process (hil.cli.main calls this before it imports python-can): it imports rerun
+    while this one imports the rig and runs it; the run ends it when the scenario writes no recording
+    (hil.outputs.recording_process)."""
+    if not (args.list or args.show):
+        args.recording_process = RecordingProcess.start()
+
+
 def run(args: argparse.Namespace) -> int:
     if args.list or args.show:
         return _list_or_show(args)
-    # the recording's process first, so that it imports rerun while this one imports the rig and runs it; the
-    # run ends it when the scenario writes no recording (hil.outputs.recording_process)
-    recording = RecordingProcess.start()
+    if not hasattr(args, "recording_process"):  # called without begin()
+        begin(args)
+    recording = args.recording_process
     try:
         return _run(args, recording)
     finally:

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import importlib.metadata
 import json
 import platform
 from pathlib import Path
 from typing import Any, Mapping
 
 from bus import fast
-from plant_fmu.toolchain import sha256_file
+from plant_fmu.toolchain import installed_version, sha256_file
 
 # The distributions whose version can change a run's numbers or files (clarabel: cvxpy's LMI solver).
 PACKAGES = ("cartpole-hil", "python-can", "cantools", "fmpy", "cvxpy", "clarabel", "numpy", "scipy", "rerun-sdk",
@@ -27,10 +26,7 @@ def package_versions() -> dict[str, str]:
     """Installed version of each of :data:`PACKAGES` ("not installed" where absent)."""
     out = {"python": platform.python_version()}
     for name in PACKAGES:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = "not installed"
+        out[name] = installed_version(name) or "not installed"
     return out
 
 
