@@ -53,23 +53,39 @@ def _check(can_id: int, data: bytes) -> None:
         raise BusError(f"classical CAN data length must be 0..8 bytes, got {len(data)}")
 
 
+def _stuff_bits_of(state: int, bits: int, width: int) -> tuple[int, int, int]:
+    """``width`` bits fed MSB first to the stuffing automaton in ``state``: (stuff bits, new state, 1 when the last
+    bit is the fifth equal one, so that a stuff bit follows it)."""
+    value, count = divmod(state, 5)
+    stuffs = last = 0
+    for i in range(width - 1, -1, -1):
+        bit = (bits >> i) & 1
+        value, count = (value, count + 1) if bit == value else (bit, 1)
+        last = 0
+        if count == 5:  # a stuff bit of the other value: it starts the next run
+            stuffs, value, count, last = stuffs + 1, 1 - value, 1, 1
+    return stuffs, 5 * value + count, last
+
+
 def _stuff_table(width: int = 8) -> tuple[int, ...]:
     """Stuffing automaton over ``width`` bits at a time, MSB first (whole bytes; 7 for the CRC's last bits).
 
     State ``5 * value + count``: the last bit's value and how many equal bits end the stream (1..4).
-    Entry ``[state << width | bits]`` is ``stuffs << 4 | new_state``.
+    Entry ``[state << width | bits]`` is ``stuffs << 4 | new_state``. Built from the automaton over the low
+    four bits and over the rest (a tenth of the bit steps: the tables are built at every start-up).
     """
+    lo_w = min(4, width)
+    hi_w = width - lo_w
+    lo = [_stuff_bits_of(state, bits, lo_w) for state in range(10) for bits in range(1 << lo_w)]
+    hi = [_stuff_bits_of(state, bits, hi_w) for state in range(10) for bits in range(1 << hi_w)]
     table = []
     for state in range(10):
-        for bits in range(1 << width):
-            value, count = divmod(state, 5)
-            stuffs = 0
-            for i in range(width - 1, -1, -1):
-                bit = (bits >> i) & 1
-                value, count = (value, count + 1) if bit == value else (bit, 1)
-                if count == 5:  # a stuff bit of the other value: it starts the next run
-                    stuffs, value, count = stuffs + 1, 1 - value, 1
-            table.append(stuffs << 4 | (5 * value + count))
+        for h in range(1 << hi_w):
+            s1, mid, _ = hi[state << hi_w | h]
+            row = mid << lo_w
+            for low in range(1 << lo_w):
+                s2, end, _ = lo[row | low]
+                table.append((s1 + s2) << 4 | end)
     return tuple(table)
 
 
@@ -258,19 +274,14 @@ def _fd_check(can_id: int, data: bytes) -> None:
 
 
 def _ends_with_stuff_table() -> tuple[int, ...]:
-    """``[state << 8 | byte]``: 1 where the byte's last bit is the fifth equal one (a stuff bit follows it)."""
+    """``[state << 8 | byte]``: 1 where the byte's last bit is the fifth equal one (a stuff bit follows it):
+    the automaton over the high four bits, then over the low four, whose last bit decides."""
+    nibble = [_stuff_bits_of(state, bits, 4) for state in range(10) for bits in range(16)]
     table = []
     for state in range(10):
-        value, count = divmod(state, 5)
         for byte in range(256):
-            v, c, last = value, count, 0
-            for i in range(7, -1, -1):
-                bit = (byte >> i) & 1
-                v, c = (v, c + 1) if bit == v else (bit, 1)
-                last = 0
-                if c == 5:
-                    v, c, last = 1 - v, 1, 1
-            table.append(last)
+            mid = nibble[state << 4 | byte >> 4][1]
+            table.append(nibble[mid << 4 | (byte & 0xF)][2])
     return tuple(table)
 
 

@@ -3,10 +3,12 @@ run's own process writes, read back with rerun's reader; and nothing lost when t
 from __future__ import annotations
 
 import os
+import pickle
 import subprocess
 import sys
 import types
 
+import numpy as np
 import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
@@ -14,7 +16,7 @@ from rerun.chunk import RrdReader
 from hil.errors import OutputError
 from hil.outputs import recording_process
 from hil.outputs.files import temporary_name
-from hil.outputs.recorder import RRD_END
+from hil.outputs.recorder import ROW_COLUMNS, RRD_END
 from hil.outputs.recording_process import RecordingProcess
 from hil.rig.master import run_scenario
 from hil.rig.scenario import load_scenario
@@ -67,6 +69,10 @@ def _inputs():
     return types.SimpleNamespace(frame_t=[], frame_latency=[], can_error_history=None, secoc_bursts=[])
 
 
+def _one_tick() -> dict[str, np.ndarray]:
+    return {name: np.zeros(1) for name in ROW_COLUMNS}
+
+
 def test_a_run_writes_the_recording_itself_when_the_process_is_gone(fmu_path, tmp_path):
     proc = RecordingProcess.start()
     assert proc is not None
@@ -83,7 +89,7 @@ def test_an_error_of_the_process_is_one_output_error_naming_the_file(tmp_path):
     target = tmp_path / "a-file" / "recording.rrd"
     proc = RecordingProcess.start()
     assert proc is not None
-    proc.hand_over(target, {"t": pa.array([0.0]).to_numpy()}, _inputs(), pole_length=1.0, recording_name="x")
+    assert proc.hand_over(target, _one_tick(), _inputs(), pole_length=1.0, recording_name="x")
     with pytest.raises(OutputError, match=r"a-file/recording\.rrd: Not a directory"):
         proc.finish()
 
@@ -93,6 +99,21 @@ def test_the_process_writes_nothing_when_the_run_hands_nothing_over(tmp_path):
     assert proc is not None
     proc._proc.stdin.close()  # the run's process gone before its loop ended
     assert proc._proc.wait(30) == 0
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_run_gone_mid_stream_leaves_no_file(tmp_path):
+    """The run's process dies while its loop goes (the messages stop before their end): the process removes
+    both temporary files, answers nothing and ends."""
+    proc = RecordingProcess.start()
+    assert proc is not None
+    job = {"path": str(tmp_path / "recording.rrd"), "trace": str(tmp_path / "trace.csv"), "pole_length": 1.0,
+           "recording_name": "x", "period_s": 1e-3}
+    rows = np.column_stack([np.arange(50) * 1e-3] + [np.zeros(50)] * (len(ROW_COLUMNS) - 1))
+    stdin = proc._proc.stdin
+    stdin.write(pickle.dumps(("begin", job)) + pickle.dumps(("rows", rows.tobytes())))
+    stdin.close()
+    assert proc._proc.wait(60) == 0 and proc._proc.stdout.read() == b""
     assert list(tmp_path.iterdir()) == []
 
 
@@ -131,7 +152,7 @@ def test_a_process_killed_while_it_writes_leaves_no_temporary_file(tmp_path):
     proc = RecordingProcess.start()
     assert proc is not None
     target = tmp_path / "recording.rrd"
-    assert proc.hand_over(target, {"t": pa.array([0.0]).to_numpy()}, _inputs(), pole_length=1.0, recording_name="x")
+    assert proc.hand_over(target, _one_tick(), _inputs(), pole_length=1.0, recording_name="x")
     proc._proc.kill()  # mid-write, as an OOM kill would: its write_atomic temporary file stays behind
     proc._proc.wait()
     temporary_name(target, proc._proc.pid).write_bytes(b"half a recording")
@@ -142,6 +163,6 @@ def test_a_process_killed_while_it_writes_leaves_no_temporary_file(tmp_path):
 def test_series_that_cannot_be_packed_are_left_to_the_run(tmp_path):
     proc = RecordingProcess.start()
     assert proc is not None
-    assert not proc.hand_over(tmp_path / "recording.rrd", {"t": lambda: 0.0}, _inputs(), pole_length=1.0,
+    assert not proc.hand_over(tmp_path / "recording.rrd", {**_one_tick(), "x": [lambda: 0.0]}, _inputs(), pole_length=1.0,
                               recording_name="x")
     assert proc._proc.poll() is not None  # ended

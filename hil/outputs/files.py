@@ -73,20 +73,40 @@ def fsync_dir(folder: Path) -> None:
 def write_atomic(path: Path, write: Callable[[Path], object]) -> Path:
     """Write ``path`` with ``write(temporary_path)``, then rename it into place; OutputError naming ``path``."""
     path = Path(path)
-    tmp = temporary_name(path)
     with naming(path):
+        tmp = start_atomic(path)
         try:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)  # left by a killed process of the same id; unlink never follows a link
-            os.close(os.open(tmp, _NEW, 0o644))
             write(tmp)
-            fsync_file(tmp)
-            os.replace(tmp, path)
+            finish_atomic(path)
         except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
+            discard_atomic(path)
             raise
     return path
+
+
+def start_atomic(path: Path) -> Path:
+    """The temporary name :func:`write_atomic` writes ``path`` under, created afresh and empty (a file of the same
+    name left by a killed process of the same id removed first; unlink never follows a link). A file written over
+    time (a recording streamed while its run goes) goes into place with :func:`finish_atomic`. OSError as it comes:
+    callers name the file (:func:`naming`)."""
+    tmp = temporary_name(path)
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(tmp)
+    os.close(os.open(tmp, _NEW, 0o644))
+    return tmp
+
+
+def finish_atomic(path: Path) -> None:
+    """The temporary file of :func:`start_atomic` flushed to the disk and renamed to ``path``."""
+    tmp = temporary_name(path)
+    fsync_file(tmp)
+    os.replace(tmp, path)
+
+
+def discard_atomic(path: Path) -> None:
+    """The temporary file of :func:`start_atomic` removed, if it is there."""
+    with contextlib.suppress(OSError):
+        os.unlink(temporary_name(path))
 
 
 def write_text_atomic(path: Path, text: str) -> Path:

@@ -529,12 +529,16 @@ class StreamedRecording:
     the values sent. The file is a valid recording at every chunk (rerun's file sink appends)."""
 
     def __init__(self, path: Path, *, application_id: str = "cartpole-hil", pole_length: float = 1.0,
-                 recording_name: str = "run", period_s: float = 1e-3) -> None:
+                 recording_name: str = "run", period_s: float = 1e-3, dashboard_first: bool = True) -> None:
+        """``dashboard_first``: the dashboard (without y ranges) at the start too, so that the file shows it at
+        every chunk (a real-time run's, which a kill may end); without it, only the one of :meth:`finish` (a
+        file renamed into place once finished, as :func:`write_rerun` writes it)."""
         import rerun as rr  # only when a recording is written: rerun is a large import
 
         self.path = Path(path)
         self._rec = rec = rr.RecordingStream(application_id, recording_id=recording_name)
-        rec.save(str(path), default_blueprint=blueprint())
+        rec.save(str(path), default_blueprint=blueprint() if dashboard_first else None)
+        self._dashboard_sent = dashboard_first
         for s in SERIES:
             rec.log(s.entity, rr.SeriesLines(names=s.legend, colors=[s.color]), static=True)
         rec.log(LATENCY.entity, rr.SeriesPoints(names=LATENCY.legend, colors=[LATENCY.color], marker_sizes=1.0),
@@ -604,6 +608,6 @@ class StreamedRecording:
             self._rec.send_columns(s.entity, indexes=[_time_column(t)], columns=rr.Scalars.columns(scalars=v))
             self._extend(s.entity, v)
         values = {e: np.asarray(lo_hi, dtype=float) for e, lo_hi in self._extremes.items()}  # _y_range: extremes
-        if values:
+        if values or not self._dashboard_sent:
             self._rec.send_blueprint(blueprint(values), make_active=True, make_default=True)
         _close(self._rec, self.path)

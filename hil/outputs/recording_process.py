@@ -1,15 +1,21 @@
-"""recording.rrd of a lockstep run, written by a process of its own that starts with the run.
+"""recording.rrd and trace.csv of a lockstep run, written by a process of its own that starts with the run.
 
 Importing rerun and encoding the recording were most of a default run's time besides its loop: 0.35 s for the
 import, 0.3 s for pandas (below) and a quarter of a second for the dashboard and the columns, on this project's
 machine (docs/ARCHITECTURE.md, "Start-up"). A lockstep run that writes a recording starts this process first
-(:meth:`RecordingProcess.start`; ``cartpole-hil run`` does so before it imports the rig, and only it: a sweep
-worker or a program calling ``run_scenario`` writes its recordings itself). The process imports
-rerun while the run loads its plant and runs its loop, and is handed the run's series when the loop ends, as
-one pickle through its stdin (:meth:`RecordingProcess.hand_over`). The run's process meanwhile writes trace.csv
-and the DBC; it then waits for the recording (:meth:`RecordingProcess.finish`) and writes metrics.json last, as
-before. The recording is :func:`hil.outputs.recorder.write_rerun`'s, the function a run without this process
-calls itself.
+(:meth:`RecordingProcess.start`; ``cartpole-hil run`` does so before it imports python-can, and only it: a sweep
+worker or a program calling ``run_scenario`` writes its recordings itself). The process imports rerun while the
+run loads its plant. Once the loop starts (:meth:`RecordingProcess.stream`), a thread of the run's process sends
+it the ticks and delivered frames the loop has added, every :data:`FEED_EVERY_S`, through its stdin (pickled
+messages: ``begin``, then ``rows`` and ``frames``, then ``end``); the loop itself does nothing for it. The
+process writes them as they come, on the other CPU: the recording with
+:class:`hil.outputs.recorder.StreamedRecording` (the series a run without this process writes with
+:func:`~hil.outputs.recorder.write_rerun`, value for value, and the same dashboard, sent once at the end with its
+y ranges) and trace.csv with :func:`~hil.outputs.recorder.write_trace_rows` (the bytes of one written at once),
+each under its temporary name. When the loop ends (:meth:`RecordingProcess.hand_over`) the thread sends the rest
+and the CAN nodes' history; the process finishes both files, renames them into place and answers. The run's
+process meanwhile writes the CAN log and the DBC; it then waits for the answer (:meth:`RecordingProcess.finish`)
+and writes metrics.json last, as before.
 
 pyarrow's ``pa.array`` of a Python list asks pandas whether the list is a pandas object, and imports pandas to
 find out (0.3 s); rerun builds its dashboard from such lists. This process holds no pandas object, so it tells
@@ -19,38 +25,44 @@ pyarrow).
 When things go wrong nothing is lost:
 
 - The process runs in its own session and ignores SIGINT, SIGTERM and SIGHUP: a Ctrl-C reaches the run, which
-  finishes its files as it always does, this recording among them.
-- An error writing the file (a full disk) comes back as one OutputError naming recording.rrd.
-- If the process cannot be started, or ends without an answer (killed, crashed), the run writes the recording
-  itself (:meth:`RecordingProcess.finish` returns False).
-- If the run's process dies before it hands the series over, this one reads the end of its stdin and exits
-  without writing; after that it finishes the recording and ends.
+  finishes its files as it always does, these two among them.
+- An error writing a file (a full disk) comes back as one OutputError naming it; the temporary files go.
+- If the process cannot be started, or ends without an answer (killed, crashed), the run writes both files
+  itself from its own copy of the series (:meth:`RecordingProcess.finish` returns False).
+- If the run's process dies before the end, this one reads the end of its stdin, removes its temporary files
+  and exits without writing; after the end it finishes the files and ends.
 """
 from __future__ import annotations
 
+import array
 import errno
 import importlib.abc
 import json
 import os
 import pickle
+import select
 import signal
 import subprocess
 import sys
 import threading
 import types
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, NoReturn
 
 from hil.errors import OutputError
+from hil.outputs import files
 from hil.outputs.files import temporary_name
 
 #: How long :meth:`RecordingProcess.finish` waits for the recording before it gives up on it, s (an hour's run
 #: takes about half a minute; a full disk is answered within a second, by the process's watcher).
 FINISH_TIMEOUT_S = 600.0
+#: How often the run's thread sends the ticks the loop added, s (a default run's loop adds about 2,000 in this
+#: time on this project's machine; the process writes them in a fifth of it).
+FEED_EVERY_S = 0.05
 
 
 class RecordingProcess:
-    """The process that writes one run's recording.rrd (the module's docstring says how and why)."""
+    """The process that writes one run's recording.rrd and trace.csv (the module's docstring says how and why)."""
 
     def __init__(self, proc: subprocess.Popen) -> None:
         self._proc = proc
@@ -59,6 +71,10 @@ class RecordingProcess:
         self._timed_out = False
         self._path: Path | None = None
         self._trace: Path | None = None
+        self._buffers: Any = None
+        self._width = 0
+        self._done = threading.Event()  # the loop is over (hand_over) or the run gives the process up (cancel)
+        self._end: dict[str, Any] | None = None
 
     @classmethod
     def start(cls) -> "RecordingProcess | None":
@@ -74,71 +90,140 @@ class RecordingProcess:
             return None
         return cls(proc)
 
+    def stream(self, path: Path, buffers: Any, *, pole_length: float, recording_name: str, period_s: float,
+               trace: Path | None = None) -> None:
+        """Start sending the series of ``buffers`` (a lockstep loop's hil.outputs.recorder.RunBuffers: ``flat``
+        rows, ``frame_t``, ``frame_latency``) as the loop adds them; the process writes ``path`` (and, with
+        ``trace``, trace.csv there) from them. Returns at once (a thread sends them)."""
+        from hil.outputs.recorder import ROW_COLUMNS  # here: numpy comes with it (`run --help` imports this)
+
+        self._path, self._trace = Path(path), None if trace is None else Path(trace)
+        self._buffers, self._width = buffers, len(ROW_COLUMNS)
+        begin = pickle.dumps(("begin", {"path": str(path), "trace": None if trace is None else str(trace),
+                                        "pole_length": float(pole_length), "recording_name": recording_name,
+                                        "period_s": float(period_s)}), protocol=pickle.HIGHEST_PROTOCOL)
+        self._thread = threading.Thread(target=self._feed, args=(begin,), name="cartpole-hil-recording",
+                                        daemon=True)
+        self._thread.start()
+
     def hand_over(self, path: Path, arrays: Mapping[str, Any], buffers: Any, *, pole_length: float,
                   recording_name: str, trace: Path | None = None) -> bool:
-        """Send the run's series and start writing ``path`` (and, with ``trace``, trace.csv there, on a thread
-        beside the recording); returns at once (a thread feeds the pipe). False, with the process ended, when
-        the series cannot be packed (no memory for the copy): the caller then writes both itself."""
-        inputs = types.SimpleNamespace(frame_t=buffers.frame_t, frame_latency=buffers.frame_latency,
-                                       can_error_history=buffers.can_error_history,
-                                       secoc_bursts=list(buffers.secoc_bursts or ()))
+        """The loop is over: send what the process has not had yet and the end (the CAN nodes' history and the
+        SecOC bursts of ``buffers``), and let it finish ``path`` (and ``trace``); returns at once. Without
+        :meth:`stream` first the whole run goes now, from ``arrays``. False, with the process ended, when the
+        series cannot be sent (no memory for the copy, values that are not numbers, the process gone): the
+        caller then writes both files itself."""
+        if self._thread is None:
+            try:
+                self._buffers = _WholeRun(arrays, buffers)
+            except (KeyError, TypeError, ValueError, MemoryError):
+                self.cancel()
+                return False
+            self.stream(path, self._buffers, pole_length=pole_length, recording_name=recording_name,
+                        period_s=self._buffers.period_s, trace=trace)
         try:
-            payload = pickle.dumps({"path": str(path), "arrays": dict(arrays), "buffers": inputs,
-                                    "pole_length": float(pole_length), "recording_name": recording_name,
-                                    "trace": None if trace is None else str(trace)},
-                                   protocol=pickle.HIGHEST_PROTOCOL)
+            self._end = pickle.dumps(("end", {"can": buffers.can_error_history,
+                                              "secoc_bursts": list(buffers.secoc_bursts or ())}),
+                                     protocol=pickle.HIGHEST_PROTOCOL)
         except Exception:  # MemoryError, or an object pickle cannot take: the run has the series either way
             self.cancel()
             return False
-        self._path, self._trace = Path(path), None if trace is None else Path(trace)
-        self._thread = threading.Thread(target=self._talk, args=(payload,), name="cartpole-hil-recording",
-                                        daemon=True)
-        self._thread.start()
+        self._done.set()
         return True
 
-    def _talk(self, payload: bytes) -> None:
+    def _feed(self, begin: bytes) -> None:
+        """The thread: ``begin``, the new ticks and frames every FEED_EVERY_S, the rest and ``end`` once the loop
+        is over; then the process's answer."""
+        stdin = self._proc.stdin
+        rows = frames = 0
         try:
-            self._answer = self._proc.communicate(payload, timeout=FINISH_TIMEOUT_S)
+            stdin.write(begin)
+            while True:
+                over = self._done.wait(FEED_EVERY_S)
+                rows, frames = self._send_new(stdin, rows, frames)
+                if over:
+                    break
+            if self._end is not None:  # (None: cancelled; the process reads the end of its stdin)
+                stdin.write(self._end)
+        except (OSError, ValueError):  # the process ended (its answer, if any, says why) or was killed
+            pass
+        try:
+            self._answer = self._proc.communicate(timeout=FINISH_TIMEOUT_S)  # stdin flushed and closed first
         except subprocess.TimeoutExpired:
             self._timed_out = True
         except (OSError, ValueError):
             self._answer = None
 
+    def _send_new(self, stdin: Any, rows: int, frames: int) -> tuple[int, int]:
+        """The ticks and frames added since ``rows`` and ``frames`` were sent (slices taken under the
+        interpreter lock, whole rows only: the loop only appends)."""
+        b, w = self._buffers, self._width
+        n = len(b.flat) // w
+        if n > rows:
+            stdin.write(pickle.dumps(("rows", b.flat[rows * w:n * w].tobytes()), protocol=pickle.HIGHEST_PROTOCOL))
+        m = min(len(b.frame_t), len(b.frame_latency))
+        if m > frames:
+            stdin.write(pickle.dumps(("frames", (array.array("d", b.frame_t[frames:m]).tobytes(),
+                                                 array.array("d", b.frame_latency[frames:m]).tobytes())),
+                                     protocol=pickle.HIGHEST_PROTOCOL))
+        stdin.flush()
+        return max(n, rows), max(m, frames)
+
     def finish(self) -> bool:
-        """Wait for the recording: True when the process wrote it; False when it ended without an answer (the
-        caller writes the recording itself). Raises OutputError naming the file when the process could not write
-        it, or did not finish within FINISH_TIMEOUT_S."""
-        if self._thread is None:
+        """Wait for the files: True when the process wrote them; False when it ended without an answer (the
+        caller writes both itself). Raises OutputError naming the file when the process could not write it, or
+        did not finish within FINISH_TIMEOUT_S."""
+        if self._thread is None or self._end is None:
             self.cancel()
             return False
-        self._thread.join()
-        if self._timed_out:  # alive but silent: writing it here would most likely hang the same way
+        self._thread.join(FINISH_TIMEOUT_S)  # (the thread may wait on a pipe the process no longer reads)
+        if self._timed_out or self._thread.is_alive():  # alive but silent: here it would most likely hang too
             self.cancel()
             raise OutputError(f"cannot write {self._path}: the recording process did not finish it within "
                               f"{FINISH_TIMEOUT_S:g} s")
         answer = _last_json(self._answer[0]) if self._answer is not None else {}
         if answer.get("written"):
             return True
-        self.cancel()  # ended or ending: what it left of the file goes
+        self.cancel()  # ended or ending: what it left of the files goes
         if "error" in answer:
             raise OutputError(answer["error"])
         return False  # killed or crashed before it answered (what it said is on the run's stderr)
 
     def cancel(self) -> None:
-        """End the process without a recording (the run wrote none, or writes it itself), and remove what it
-        left of the file; safe to call twice, and after :meth:`finish`."""
+        """End the process without its files (the run wrote none, or writes them itself), and remove what it left
+        of them; safe to call twice, and after :meth:`finish`."""
         if self._proc.poll() is None:
             self._proc.kill()
-        try:
-            self._proc.communicate(timeout=10.0)
-        except (OSError, ValueError, subprocess.TimeoutExpired):
-            pass
-        for path in (self._path, self._trace):  # killed or crashed while it wrote: write_atomic's temporary file
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30.0)
+        else:
+            try:
+                self._proc.communicate(timeout=10.0)
+            except (OSError, ValueError, subprocess.TimeoutExpired):
+                pass
+        for path in (self._path, self._trace):  # killed or crashed while it wrote: its temporary files
             if path is not None:
                 try:
                     os.unlink(temporary_name(path, self._proc.pid))
                 except OSError:
                     pass
+
+
+class _WholeRun:
+    """A run's series handed over at once, in the shape :meth:`RecordingProcess.stream` reads (the rows as
+    doubles, the frames' lists)."""
+
+    def __init__(self, arrays: Mapping[str, Any], buffers: Any) -> None:
+        import numpy as np  # the run has it by now (this module is imported by `run --help`)
+
+        from hil.outputs.recorder import ROW_COLUMNS
+
+        table = np.column_stack([np.asarray(arrays[name], dtype=np.float64) for name in ROW_COLUMNS])
+        self.flat = array.array("d", table.tobytes())
+        self.frame_t, self.frame_latency = list(buffers.frame_t), list(buffers.frame_latency)
+        t = table[:, 0]  # the tick period as write_rerun's animation takes it
+        self.period_s = float(np.median(np.diff(t))) if t.size > 1 else 0.02
 
 
 def child_pythonpath() -> str:
@@ -173,50 +258,151 @@ class _NoPandas(importlib.abc.MetaPathFinder):
         return None
 
 
-def _child() -> int:
-    """The process: rerun imported, then one pickle read from stdin and its recording (and trace.csv) written."""
+class _Files:
+    """The process's two files, each under its temporary name until :meth:`finish` renames it into place."""
+
+    def __init__(self, job: Mapping[str, Any]) -> None:
+        # the process's own: `cartpole-hil run --help` imports this module, and numpy with it would double that
+        # command's time
+        from hil.outputs import recorder
+
+        self._recorder = recorder
+        self.path = Path(job["path"])
+        self.trace_path = Path(job["trace"]) if job.get("trace") else None
+        self._t: list[Any] = []
+        self.trace = None
+        self.recording = None
+        with files.naming(self.path):
+            tmp = files.start_atomic(self.path)
+            self.recording = recorder.StreamedRecording(tmp, pole_length=job["pole_length"],
+                                                        recording_name=job["recording_name"],
+                                                        period_s=job["period_s"], dashboard_first=False)
+        if self.trace_path is not None:
+            with files.naming(self.trace_path):
+                self.trace = open(files.start_atomic(self.trace_path), "r+b")
+                self.trace.write(recorder.TRACE_HEADER)
+
+    def rows(self, data: bytes) -> None:
+        import numpy as np  # (see __init__)
+
+        table = np.frombuffer(data, dtype=np.float64).reshape(-1, len(self._recorder.ROW_COLUMNS))
+        if self.trace is not None:
+            with files.naming(self.trace_path):
+                self._recorder.write_trace_rows(
+                    self.trace, {name: table[:, i] for i, name in enumerate(self._recorder.TRACE_COLUMNS)})
+        with files.naming(self.path):
+            self.recording.rows(table)
+        self._t.append(table[:, 0].copy())
+
+    def frames(self, t: bytes, latency: bytes) -> None:
+        import numpy as np  # (see __init__)
+
+        with files.naming(self.path):
+            self.recording.frames(np.frombuffer(t, dtype=np.float64), np.frombuffer(latency, dtype=np.float64))
+
+    def finish(self, end: Mapping[str, Any]) -> None:
+        """trace.csv, then the recording (the CAN nodes' series, the SecOC bursts, the dashboard), each complete
+        and renamed into place; OutputError naming the file."""
+        import numpy as np  # (see __init__)
+
+        if self.trace is not None:
+            with files.naming(self.trace_path):
+                self.trace.close()
+                files.finish_atomic(self.trace_path)
+        t = np.concatenate(self._t) if self._t else np.empty(0)
+        with files.naming(self.path):
+            self.recording.finish(end.get("can"), t, end.get("secoc_bursts", ()))
+            self._recorder.check_rrd_complete(files.temporary_name(self.path))
+            files.finish_atomic(self.path)
+
+    def discard(self) -> None:
+        """Both temporary files removed (the run ended without its end, or a file failed)."""
+        if self.trace is not None:
+            self.trace.close()
+            files.discard_atomic(self.trace_path)
+        files.discard_atomic(self.path)
+
+
+def _child() -> NoReturn:
+    """The process: rerun imported, then the run's messages from stdin, its recording and trace.csv written; it
+    ends with :func:`_end`."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     sys.meta_path.insert(0, _NoPandas())  # pyarrow: no pandas here (the module's docstring says why)
     import rerun  # noqa: F401  (here, after pandas is hidden: the import this process takes off the run's path)
 
-    # the process's own: `cartpole-hil run --help` imports this module (for the class above), and numpy with it
-    # would double that command's time
-    from hil.outputs.recorder import FLUSH_SLICE_S, disk_full, write_recording, write_trace_file
+    # the process's own (see _Files)
+    from hil.outputs.recorder import FLUSH_SLICE_S, disk_full
 
+    if not select.select([sys.stdin], [], [], 0.0)[0]:  # nothing sent yet: time to spare
+        _warm_up()
+    stdin = sys.stdin.buffer
     try:
-        job = pickle.load(sys.stdin.buffer)
-    except (EOFError, pickle.UnpicklingError):  # the run ended without handing anything over
-        return 0
+        kind, job = pickle.load(stdin)
+    except (EOFError, pickle.UnpicklingError):  # the run ended without a loop
+        _end(0)
     path = Path(job["path"])
     done = threading.Event()
-    threading.Thread(target=_watch_the_disk, args=(path, temporary_name(path), done, FLUSH_SLICE_S, disk_full),
-                     name="cartpole-hil-disk", daemon=True).start()
-    trace_error: list[str] = []
-    tracer = None
-    if job.get("trace"):  # pyarrow's CSV writer and rerun's encoder both release the interpreter: two CPUs
-        def trace() -> None:
-            try:
-                write_trace_file(Path(job["trace"]), job["arrays"])
-            except OutputError as exc:
-                trace_error.append(str(exc))
-
-        tracer = threading.Thread(target=trace, name="cartpole-hil-trace")
-        tracer.start()
+    others = [temporary_name(Path(job["trace"]))] if job.get("trace") else []
+    threading.Thread(target=_watch_the_disk, args=(path, temporary_name(path), done, FLUSH_SLICE_S, disk_full,
+                                                   others), name="cartpole-hil-disk", daemon=True).start()
+    out: _Files | None = None
     try:
-        write_recording(path, job["arrays"], job["buffers"], pole_length=job["pole_length"],
-                        recording_name=job["recording_name"])
+        out = _Files(job)
+        while True:
+            try:
+                kind, payload = pickle.load(stdin)
+            except (EOFError, pickle.UnpicklingError):  # the run ended before its end: nothing written
+                with _ANSWER:
+                    done.set()
+                out.discard()
+                _end(0)
+            if kind == "rows":
+                out.rows(payload)
+            elif kind == "frames":
+                out.frames(*payload)
+            else:  # "end"
+                out.finish(payload)
+                break
         answer, code = {"written": str(path)}, 0
-    except OutputError as exc:
-        answer, code = {"error": str(exc)}, 1
-    if tracer is not None:
-        tracer.join()
-        if trace_error:  # trace.csv's error first, as a run writing both itself reports it
-            answer, code = {"error": trace_error[0]}, 1
+    except Exception as exc:  # noqa: BLE001  (OutputError naming the file; or rerun's own RuntimeError)
+        if isinstance(exc, OutputError):
+            message = str(exc)
+        else:  # rerun's words: "Failed to encode LogMsg: Failed to write: No space left on device (os error 28)"
+            message = f"cannot write {path}: {os.strerror(errno.ENOSPC) if disk_full(path.parent) else exc}"
+        answer, code = {"error": message}, 1
+        if out is not None:
+            out.discard()
     with _ANSWER:  # one answer: this one, or the watcher's
         done.set()
         _say(answer)
-    return code
+    _end(code)
+
+
+def _end(code: int) -> NoReturn:
+    """End the process now: the files are on the disk (written, synced and renamed) or gone, and the answer said.
+    Not through the interpreter's teardown: it takes 0.15-0.25 s with rerun loaded, which the run would wait for,
+    and it would close the recording's stream again, which on a full disk never returns (rerun 0.41's
+    disconnect), leaving the run waiting on a process that no longer reads."""
+    sys.stdout.flush()
+    os._exit(code)
+
+
+def _warm_up() -> None:
+    """A recording of three ticks written to the null device, so that the run's own does not pay rerun's
+    first-call costs (the dashboard's classes, the file sink, the column encoders: about 10 ms at the end of a
+    default run on this project's machine). Any error is the run's recording's to report."""
+    import numpy as np  # (see _Files)
+
+    from hil.outputs.recorder import ROW_COLUMNS, write_rerun
+
+    arrays = {name: np.zeros(3) for name in ROW_COLUMNS}
+    arrays["t"] = np.array([0.0, 1e-3, 2e-3])
+    buffers = types.SimpleNamespace(frame_t=[0.0], frame_latency=[1e-4], can_error_history=None, secoc_bursts=[])
+    try:
+        write_rerun(Path(os.devnull), arrays, buffers, recording_name="warm-up")
+    except Exception:  # noqa: BLE001  (the real recording meets the same error, and reports it)
+        pass
 
 
 def _say(answer: dict[str, Any]) -> None:
@@ -226,10 +412,12 @@ def _say(answer: dict[str, Any]) -> None:
         pass
 
 
-def _watch_the_disk(path: Path, tmp: Path, done: threading.Event, every_s: float, disk_full: Any) -> None:
+def _watch_the_disk(path: Path, tmp: Path, done: threading.Event, every_s: float, disk_full: Any,
+                    others: list[Path] = ()) -> None:
     """End the process with an error naming ``path`` when its disk is full and the file stops growing: rerun
     (0.41) then never returns from opening the file (``save``, which writes the dashboard) nor from a flush, and
-    neither can be interrupted. The temporary file ``tmp`` goes first; the run reports the error."""
+    neither can be interrupted. The temporary file ``tmp`` (and ``others``, trace.csv's) goes first; the run
+    reports the error."""
     size, full_checks = -1, 0
     while not done.wait(every_s):
         try:
@@ -243,17 +431,14 @@ def _watch_the_disk(path: Path, tmp: Path, done: threading.Event, every_s: float
             with _ANSWER:
                 if done.is_set() or not os.path.exists(tmp):  # finished meanwhile (renamed): its answer comes
                     return
-                try:
-                    os.unlink(tmp)
-                except OSError:
-                    pass
+                for name in (tmp, *others):
+                    try:
+                        os.unlink(name)
+                    except OSError:
+                        pass
                 _say({"error": f"cannot write {path}: {os.strerror(errno.ENOSPC)}"})
                 os._exit(1)
 
 
 if __name__ == "__main__":
-    code = _child()
-    sys.stdout.flush()
-    # the recording is on the disk (written, synced and renamed) and the answer said: end here, without the
-    # interpreter's teardown of rerun (0.15-0.25 s, which the run would wait for)
-    os._exit(code)
+    _child()
