@@ -40,12 +40,10 @@ import importlib.abc
 import json
 import os
 import pickle
-import select
 import signal
 import subprocess
 import sys
 import threading
-import types
 from pathlib import Path
 from typing import Any, Mapping, NoReturn
 
@@ -334,8 +332,6 @@ def _child() -> NoReturn:
     # the process's own (see _Files)
     from hil.outputs.recorder import FLUSH_SLICE_S, disk_full
 
-    if not select.select([sys.stdin], [], [], 0.0)[0]:  # nothing sent yet: time to spare
-        _warm_up()
     stdin = sys.stdin.buffer
     try:
         kind, job = pickle.load(stdin)
@@ -386,23 +382,6 @@ def _end(code: int) -> NoReturn:
     disconnect), leaving the run waiting on a process that no longer reads."""
     sys.stdout.flush()
     os._exit(code)
-
-
-def _warm_up() -> None:
-    """A recording of three ticks written to the null device, so that the run's own does not pay rerun's
-    first-call costs (the dashboard's classes, the file sink, the column encoders: about 10 ms at the end of a
-    default run on this project's machine). Any error is the run's recording's to report."""
-    import numpy as np  # (see _Files)
-
-    from hil.outputs.recorder import ROW_COLUMNS, write_rerun
-
-    arrays = {name: np.zeros(3) for name in ROW_COLUMNS}
-    arrays["t"] = np.array([0.0, 1e-3, 2e-3])
-    buffers = types.SimpleNamespace(frame_t=[0.0], frame_latency=[1e-4], can_error_history=None, secoc_bursts=[])
-    try:
-        write_rerun(Path(os.devnull), arrays, buffers, recording_name="warm-up")
-    except Exception:  # noqa: BLE001  (the real recording meets the same error, and reports it)
-        pass
 
 
 def _say(answer: dict[str, Any]) -> None:
