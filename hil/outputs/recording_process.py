@@ -40,6 +40,7 @@ import importlib.abc
 import json
 import os
 import pickle
+import queue
 import signal
 import subprocess
 import sys
@@ -54,9 +55,10 @@ from hil.outputs.files import temporary_name
 #: How long :meth:`RecordingProcess.finish` waits for the recording before it gives up on it, s (an hour's run
 #: takes about half a minute; a full disk is answered within a second, by the process's watcher).
 FINISH_TIMEOUT_S = 600.0
-#: How often the run's thread sends the ticks the loop added, s (a default run's loop adds about 2,000 in this
-#: time on this project's machine; the process writes them in a fifth of it).
-FEED_EVERY_S = 0.05
+#: How often the run's thread sends the ticks the loop added, s (a default run's loop adds about 800 in this time
+#: on this project's machine; the process writes them in a fifth of it). The last of them is written after the
+#: loop: the shorter the time, the less the run waits at its end.
+FEED_EVERY_S = 0.02
 
 
 class RecordingProcess:
@@ -332,11 +334,13 @@ def _child() -> NoReturn:
     # the process's own (see _Files)
     from hil.outputs.recorder import FLUSH_SLICE_S, disk_full
 
-    stdin = sys.stdin.buffer
-    try:
-        kind, job = pickle.load(stdin)
-    except (EOFError, pickle.UnpicklingError):  # the run ended without a loop
+    messages: queue.SimpleQueue = queue.SimpleQueue()
+    threading.Thread(target=_read_messages, args=(sys.stdin.buffer, messages), name="cartpole-hil-stdin",
+                     daemon=True).start()
+    first = messages.get()
+    if first is None:  # the run ended without a loop
         _end(0)
+    job = first[1]
     path = Path(job["path"])
     done = threading.Event()
     others = [temporary_name(Path(job["trace"]))] if job.get("trace") else []
@@ -346,20 +350,27 @@ def _child() -> NoReturn:
     try:
         out = _Files(job)
         while True:
-            try:
-                kind, payload = pickle.load(stdin)
-            except (EOFError, pickle.UnpicklingError):  # the run ended before its end: nothing written
+            batch = [messages.get()]  # and all that came meanwhile, written as one chunk: a process that is behind
+            while True:               # (still importing rerun when the loop started) catches up in fewer steps
+                try:
+                    batch.append(messages.get_nowait())
+                except queue.Empty:
+                    break
+            rows = [payload for kind, payload in filter(None, batch) if kind == "rows"]
+            if rows:
+                out.rows(b"".join(rows))
+            frames = [payload for kind, payload in filter(None, batch) if kind == "frames"]
+            if frames:
+                out.frames(b"".join(t for t, _ in frames), b"".join(lat for _, lat in frames))
+            end = [payload for kind, payload in filter(None, batch) if kind == "end"]
+            if end:
+                out.finish(end[0])
+                break
+            if None in batch:  # the run ended before its end: nothing written
                 with _ANSWER:
                     done.set()
                 out.discard()
                 _end(0)
-            if kind == "rows":
-                out.rows(payload)
-            elif kind == "frames":
-                out.frames(*payload)
-            else:  # "end"
-                out.finish(payload)
-                break
         answer, code = {"written": str(path)}, 0
     except Exception as exc:  # noqa: BLE001  (OutputError naming the file; or rerun's own RuntimeError)
         if isinstance(exc, OutputError):
@@ -373,6 +384,17 @@ def _child() -> NoReturn:
         done.set()
         _say(answer)
     _end(code)
+
+
+def _read_messages(stdin: Any, messages: queue.SimpleQueue) -> None:
+    """The thread that reads the run's messages as they come (while the process writes the ones before), then
+    None at the end of stdin."""
+    while True:
+        try:
+            messages.put(pickle.load(stdin))
+        except (EOFError, pickle.UnpicklingError, OSError):
+            messages.put(None)
+            return
 
 
 def _end(code: int) -> NoReturn:
