@@ -51,12 +51,23 @@ def _run(tmp_path, name, fmu_path, recording_process=None):
                         recording_process=recording_process)
 
 
-def test_the_process_writes_the_recording_the_run_would_write_itself(fmu_path, tmp_path):
+# a tick period whose animation step (0.02 s / period = 12.5) a whole run's median spacing and the scenario's
+# period would round apart
+HALF_STEP = ["controller.period_s=0.0016", "sensor.period_s=0.0016", "actuator.watchdog_s=0.01",
+             "controller.timeout_s=0.01"]
+
+
+@pytest.mark.parametrize("extra", [[], HALF_STEP], ids=["default", "half-step"])
+def test_the_process_writes_the_recording_the_run_would_write_itself(fmu_path, tmp_path, extra):
+    """Streamed to the process while the loop goes, or written by the run at its end: the same trace.csv, the
+    same dashboard, every column equal (the animation's frames among them)."""
     proc = RecordingProcess.start()
     assert proc is not None
-    by_process = _run(tmp_path, "process", fmu_path, proc)
+    by_process = run_scenario(load_scenario(None, SETTINGS + extra), tmp_path / "process", fmu_path=fmu_path,
+                              recording_process=proc)
     assert proc._answer is not None and b"written" in proc._answer[0]  # the process wrote it
-    in_process = _run(tmp_path, "in-process", fmu_path)  # without a process the run writes it itself
+    # without a process the run writes it itself
+    in_process = run_scenario(load_scenario(None, SETTINGS + extra), tmp_path / "in-process", fmu_path=fmu_path)
     assert (by_process.out_dir / "trace.csv").read_bytes() == (in_process.out_dir / "trace.csv").read_bytes()
     a, b = _views(by_process.out_dir / "recording.rrd"), _views(in_process.out_dir / "recording.rrd")
     assert len(a) == 13 and all(any(k.endswith("PlotLegend:corner") for k in v) for n, v in a.items()

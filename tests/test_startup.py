@@ -174,3 +174,13 @@ def test_the_teardown_runs_where_a_thread_is_left():
         print("not ended")
     """)
     assert out.strip() == "not ended"
+
+
+def test_run_with_its_standard_output_closed_ends_as_usual(tmp_path):
+    """Started with stdout closed (Python then has no sys.stdout), the run writes its files and exits 0."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--out", str(out), "--set", "run.duration_s=0.3"],
+                          stdout=None, stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=300,
+                          preexec_fn=lambda: os.close(1))
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((out / "metrics.json").read_text())["sim_time_s"] == pytest.approx(0.3)

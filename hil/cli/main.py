@@ -120,7 +120,8 @@ def _end_process(code: int) -> None:
     machine, a tenth of the run (docs/ARCHITECTURE.md, "Start-up"). By the time a command returns, its files
     are closed, synced and renamed (hil.outputs.files.write_atomic). The atexit handlers run first, as at a
     normal exit (CPython's ``atexit._run_exitfuncs``), then the standard streams are flushed. A process that
-    still has another thread or a child process, or a Python without that function, takes the normal exit."""
+    still has another thread or a multiprocessing child, or a Python without that function, takes the normal
+    exit."""
     run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
     mp = sys.modules.get("multiprocessing")
     if run_exitfuncs is None or threading.active_count() > 1 or (mp is not None and mp.active_children()):
@@ -128,7 +129,8 @@ def _end_process(code: int) -> None:
     run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:
-            stream.flush()
+            if stream is not None:  # (None: the process was started with that descriptor closed)
+                stream.flush()
         except (OSError, ValueError):  # a closed pipe or stream: nobody to tell
             pass
     os._exit(code)

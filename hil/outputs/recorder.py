@@ -329,9 +329,10 @@ def blueprint(values: Mapping[str, np.ndarray] | None = None) -> Any:
 
 def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffers, *,
                 application_id: str = "cartpole-hil", pole_length: float = 1.0,
-                recording_name: str = "run") -> None:
+                recording_name: str = "run", period_s: float | None = None) -> None:
     """recording.rrd: every series of :data:`SERIES` on the simulation-time timeline ``sim_time`` (whole
-    nanoseconds, rounded), written in columns, with the dashboard of :data:`VIEWS`."""
+    nanoseconds, rounded), written in columns, with the dashboard of :data:`VIEWS`. ``period_s``: the ticks'
+    period, for the animation's frames (:func:`animation_step`; default the median of the ticks' spacing)."""
     import rerun as rr  # only when a recording is written: rerun is a large import
 
     t = arrays["t"]
@@ -357,7 +358,9 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
         rec.send_columns(LATENCY.entity, indexes=[_time_column(np.asarray(buffers.frame_t, dtype=float))],
                          columns=rr.Scalars.columns(scalars=values[LATENCY.entity]))
     _write_bursts(rec, buffers.secoc_bursts)
-    _write_animation(rec, t, arrays["x"], arrays["phi"], pole_length)
+    if period_s is None:
+        period_s = float(np.median(np.diff(t))) if t.size > 1 else ANIMATION_FRAME_S
+    _write_animation(rec, t, arrays["x"], arrays["phi"], pole_length, period_s)
     _close(rec, path)
 
 
@@ -378,12 +381,13 @@ def check_rrd_complete(path: Path) -> None:
 
 
 def write_recording(path: Path, arrays: Mapping[str, np.ndarray], buffers: Any, *, pole_length: float,
-                    recording_name: str) -> Path:
+                    recording_name: str, period_s: float | None = None) -> Path:
     """recording.rrd (:func:`write_rerun`) written atomically and checked complete; OutputError naming it.
     ``buffers``: what write_rerun reads of the run's RunBuffers (frame_t, frame_latency, can_error_history,
     secoc_bursts)."""
     def recording(tmp: Path) -> None:
-        write_rerun(tmp, arrays, buffers, pole_length=pole_length, recording_name=recording_name)
+        write_rerun(tmp, arrays, buffers, pole_length=pole_length, recording_name=recording_name,
+                    period_s=period_s)
         check_rrd_complete(tmp)
 
     return files.write_atomic(path, recording)
@@ -460,10 +464,20 @@ def _close(rec: Any, path: Path) -> None:
         pass
 
 
-def _write_animation(rec: Any, t: np.ndarray, x: np.ndarray, phi: np.ndarray, pole_length: float) -> None:
+#: The animation's frame period in simulated time, s (50 frames per second).
+ANIMATION_FRAME_S = 0.02
+
+
+def animation_step(period_s: float) -> int:
+    """Every how many ticks of ``period_s`` the animation has a frame (the whole run's recording and the one
+    streamed in chunks take the same ticks)."""
+    return max(1, int(round(ANIMATION_FRAME_S / max(period_s, 1e-9))))
+
+
+def _write_animation(rec: Any, t: np.ndarray, x: np.ndarray, phi: np.ndarray, pole_length: float,
+                     period_s: float) -> None:
     """A 2D cart and pole at 50 frames per second of simulated time (y up; the view flips nothing)."""
-    step = max(1, int(round(0.02 / max(float(np.median(np.diff(t))) if t.size > 1 else 0.02, 1e-9))))
-    idx = np.arange(0, t.size, step)
+    idx = np.arange(0, t.size, animation_step(period_s))
     _animation_statics(rec, pole_length)
     _animation_columns(rec, t[idx], x[idx], phi[idx], pole_length)
 
@@ -539,12 +553,9 @@ class StreamedRecording:
         self._rec = rec = rr.RecordingStream(application_id, recording_id=recording_name)
         rec.save(str(path), default_blueprint=blueprint() if dashboard_first else None)
         self._dashboard_sent = dashboard_first
-        for s in SERIES:
-            rec.log(s.entity, rr.SeriesLines(names=s.legend, colors=[s.color]), static=True)
-        rec.log(LATENCY.entity, rr.SeriesPoints(names=LATENCY.legend, colors=[LATENCY.color], marker_sizes=1.0),
-                static=True)
+        self._frames_started = False  # the series' styles are logged with their first values, as write_rerun does
         self._pole = pole_length
-        self._step = max(1, int(round(0.02 / max(period_s, 1e-9))))  # as _write_animation: 50 frames per second
+        self._step = animation_step(period_s)
         self._rows = 0
         self._derived = _Derived()
         self._extremes: dict[str, list[float]] = {}
@@ -563,6 +574,9 @@ class StreamedRecording:
 
         if not len(table):
             return
+        if not self._rows:
+            for s in SERIES:
+                self._rec.log(s.entity, rr.SeriesLines(names=s.legend, colors=[s.color]), static=True)
         a = {name: np.ascontiguousarray(table[:, i]) for i, name in enumerate(ROW_COLUMNS)}
         derived = self._derived.values(a)
         times = [_time_column(a["t"])]
@@ -589,6 +603,10 @@ class StreamedRecording:
 
         if not t.size:
             return
+        if not self._frames_started:
+            self._frames_started = True
+            self._rec.log(LATENCY.entity, rr.SeriesPoints(names=LATENCY.legend, colors=[LATENCY.color],
+                                                          marker_sizes=1.0), static=True)
         us = np.asarray(latency, dtype=float) * 1e6
         self._rec.send_columns(LATENCY.entity, indexes=[_time_column(t)], columns=rr.Scalars.columns(scalars=us))
         self._extend(LATENCY.entity, us)

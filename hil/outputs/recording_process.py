@@ -35,6 +35,7 @@ When things go wrong nothing is lost:
 from __future__ import annotations
 
 import array
+import contextlib
 import errno
 import importlib.abc
 import json
@@ -46,7 +47,7 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
-from typing import Any, Mapping, NoReturn
+from typing import Any, Iterator, Mapping, NoReturn
 
 from hil.errors import OutputError
 from hil.outputs import files
@@ -107,7 +108,7 @@ class RecordingProcess:
         self._thread.start()
 
     def hand_over(self, path: Path, arrays: Mapping[str, Any], buffers: Any, *, pole_length: float,
-                  recording_name: str, trace: Path | None = None) -> bool:
+                  recording_name: str, trace: Path | None = None, period_s: float | None = None) -> bool:
         """The loop is over: send what the process has not had yet and the end (the CAN nodes' history and the
         SecOC bursts of ``buffers``), and let it finish ``path`` (and ``trace``); returns at once. Without
         :meth:`stream` first the whole run goes now, from ``arrays``. False, with the process ended, when the
@@ -120,7 +121,7 @@ class RecordingProcess:
                 self.cancel()
                 return False
             self.stream(path, self._buffers, pole_length=pole_length, recording_name=recording_name,
-                        period_s=self._buffers.period_s, trace=trace)
+                        period_s=self._buffers.period_s if period_s is None else period_s, trace=trace)
         try:
             self._end = pickle.dumps(("end", {"can": buffers.can_error_history,
                                               "secoc_bursts": list(buffers.secoc_bursts or ())}),
@@ -145,8 +146,8 @@ class RecordingProcess:
                     break
             if self._end is not None:  # (None: cancelled; the process reads the end of its stdin)
                 stdin.write(self._end)
-        except (OSError, ValueError):  # the process ended (its answer, if any, says why) or was killed
-            pass
+        except Exception:  # noqa: BLE001  the process ended (its answer, if any, says why) or was killed, or no
+            pass          # memory for a copy: without its end the process writes nothing, and the run both files
         try:
             self._answer = self._proc.communicate(timeout=FINISH_TIMEOUT_S)  # stdin flushed and closed first
         except subprocess.TimeoutExpired:
@@ -217,13 +218,13 @@ class _WholeRun:
     def __init__(self, arrays: Mapping[str, Any], buffers: Any) -> None:
         import numpy as np  # the run has it by now (this module is imported by `run --help`)
 
-        from hil.outputs.recorder import ROW_COLUMNS
+        from hil.outputs.recorder import ANIMATION_FRAME_S, ROW_COLUMNS
 
         table = np.column_stack([np.asarray(arrays[name], dtype=np.float64) for name in ROW_COLUMNS])
         self.flat = array.array("d", table.tobytes())
         self.frame_t, self.frame_latency = list(buffers.frame_t), list(buffers.frame_latency)
-        t = table[:, 0]  # the tick period as write_rerun's animation takes it
-        self.period_s = float(np.median(np.diff(t))) if t.size > 1 else 0.02
+        t = table[:, 0]  # the tick period where none is given, as write_rerun takes it
+        self.period_s = float(np.median(np.diff(t))) if t.size > 1 else ANIMATION_FRAME_S
 
 
 def child_pythonpath() -> str:
@@ -272,32 +273,48 @@ class _Files:
         self._t: list[Any] = []
         self.trace = None
         self.recording = None
-        with files.naming(self.path):
+        with self._naming(self.path):
             tmp = files.start_atomic(self.path)
             self.recording = recorder.StreamedRecording(tmp, pole_length=job["pole_length"],
                                                         recording_name=job["recording_name"],
                                                         period_s=job["period_s"], dashboard_first=False)
         if self.trace_path is not None:
-            with files.naming(self.trace_path):
+            with self._naming(self.trace_path):
                 self.trace = open(files.start_atomic(self.trace_path), "r+b")
                 self.trace.write(recorder.TRACE_HEADER)
+
+    @contextlib.contextmanager
+    def _naming(self, path: Path) -> Iterator[None]:
+        """Any error writing ``path`` as one OutputError naming it (files.naming turns the OS's; rerun raises
+        RuntimeError, with ENOSPC in its words on a full disk; pyarrow its own errors)."""
+        try:
+            with files.naming(path):
+                yield
+        except OutputError:
+            raise
+        except Exception as exc:  # noqa: BLE001  (see above)
+            try:
+                full = self._recorder.disk_full(path.parent)
+            except OSError:
+                full = False
+            raise OutputError(f"cannot write {path}: {os.strerror(errno.ENOSPC) if full else exc}") from exc
 
     def rows(self, data: bytes) -> None:
         import numpy as np  # (see __init__)
 
         table = np.frombuffer(data, dtype=np.float64).reshape(-1, len(self._recorder.ROW_COLUMNS))
         if self.trace is not None:
-            with files.naming(self.trace_path):
+            with self._naming(self.trace_path):
                 self._recorder.write_trace_rows(
                     self.trace, {name: table[:, i] for i, name in enumerate(self._recorder.TRACE_COLUMNS)})
-        with files.naming(self.path):
+        with self._naming(self.path):
             self.recording.rows(table)
         self._t.append(table[:, 0].copy())
 
     def frames(self, t: bytes, latency: bytes) -> None:
         import numpy as np  # (see __init__)
 
-        with files.naming(self.path):
+        with self._naming(self.path):
             self.recording.frames(np.frombuffer(t, dtype=np.float64), np.frombuffer(latency, dtype=np.float64))
 
     def finish(self, end: Mapping[str, Any]) -> None:
@@ -306,11 +323,11 @@ class _Files:
         import numpy as np  # (see __init__)
 
         if self.trace is not None:
-            with files.naming(self.trace_path):
+            with self._naming(self.trace_path):
                 self.trace.close()
                 files.finish_atomic(self.trace_path)
         t = np.concatenate(self._t) if self._t else np.empty(0)
-        with files.naming(self.path):
+        with self._naming(self.path):
             self.recording.finish(end.get("can"), t, end.get("secoc_bursts", ()))
             self._recorder.check_rrd_complete(files.temporary_name(self.path))
             files.finish_atomic(self.path)
@@ -372,12 +389,8 @@ def _child() -> NoReturn:
                 out.discard()
                 _end(0)
         answer, code = {"written": str(path)}, 0
-    except Exception as exc:  # noqa: BLE001  (OutputError naming the file; or rerun's own RuntimeError)
-        if isinstance(exc, OutputError):
-            message = str(exc)
-        else:  # rerun's words: "Failed to encode LogMsg: Failed to write: No space left on device (os error 28)"
-            message = f"cannot write {path}: {os.strerror(errno.ENOSPC) if disk_full(path.parent) else exc}"
-        answer, code = {"error": message}, 1
+    except Exception as exc:  # noqa: BLE001  (an OutputError naming the file: _Files turns every error into one)
+        answer, code = {"error": str(exc) if isinstance(exc, OutputError) else f"cannot write {path}: {exc}"}, 1
         if out is not None:
             out.discard()
     with _ANSWER:  # one answer: this one, or the watcher's
@@ -392,7 +405,7 @@ def _read_messages(stdin: Any, messages: queue.SimpleQueue) -> None:
     while True:
         try:
             messages.put(pickle.load(stdin))
-        except (EOFError, pickle.UnpicklingError, OSError):
+        except Exception:  # noqa: BLE001  (EOFError at the end; anything else ends the messages as well)
             messages.put(None)
             return
 

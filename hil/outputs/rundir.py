@@ -311,7 +311,8 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
     trace = out_dir / "trace.csv" if sc["record.trace"] and not streamed else None
     # first: it writes the recording and trace.csv while the files below are written
     handed = recording and recording_process is not None and recording_process.hand_over(
-        rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name, trace=trace)
+        rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name, trace=trace,
+        period_s=sc["controller.period_s"])
     try:
         written += _log_and_trace(out_dir, sc, arrays, record=record, streamed=streamed, trace=not handed)
     except BaseException:
@@ -323,7 +324,8 @@ def write_run(out_dir: Path, sc: Scenario, arrays: Mapping[str, np.ndarray], buf
         if not (handed and recording_process.finish()):  # where it gave no answer, both are written here
             if trace is not None and handed:
                 written.append(write_trace_file(trace, arrays))
-            write_recording(rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name)
+            write_recording(rrd, arrays, buffers, pole_length=sc["plant.l"], recording_name=out_dir.name,
+                            period_s=sc["controller.period_s"])
         elif trace is not None:
             written.append(trace)
         written.append(rrd)

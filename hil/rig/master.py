@@ -201,11 +201,11 @@ def _run_scenario(scenario: Scenario, out_dir: Path | None, *, record: bool, pro
     if streamed:
         buffers.stream_to(log)
     loop = _Loop(rig, buffers, log, progress=progress, streamed=streamed)
-    if recording_process is not None and out_dir is not None:  # it writes its files while the loop goes
-        recording_process.stream(out_dir / "recording.rrd", buffers, pole_length=scenario["plant.l"],
-                                 recording_name=out_dir.name, period_s=scenario["controller.period_s"],
-                                 trace=out_dir / "trace.csv" if scenario["record.trace"] else None)
     try:
+        if recording_process is not None and out_dir is not None:  # it writes its files while the loop goes
+            recording_process.stream(out_dir / "recording.rrd", buffers, pole_length=scenario["plant.l"],
+                                     recording_name=out_dir.name, period_s=scenario["controller.period_s"],
+                                     trace=out_dir / "trace.csv" if scenario["record.trace"] else None)
         rig.start_restbus()
     except BaseException:
         with signals.deferred():
