@@ -179,7 +179,8 @@ def test_the_teardown_runs_where_a_thread_is_left():
 def test_run_with_its_standard_output_closed_ends_as_usual(tmp_path):
     """Started with stdout closed (Python then has no sys.stdout), the run writes its files and exits 0."""
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--out", str(out), "--set", "run.duration_s=0.3"],
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--quiet", "--out", str(out), "--set",
+                           "run.duration_s=0.3"],
                           stdout=None, stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=300,
                           preexec_fn=lambda: os.close(1))
     assert proc.returncode == 0, proc.stderr
