@@ -1,11 +1,13 @@
 """`cartpole-hil bench startup`: start-up as a user meets it, whole processes timed from outside, alternating.
 
 Four commands, each a fresh interpreter, run in turn ``--rounds`` times (so that a slower moment of a shared
-machine falls on all of them alike), medians reported, and the ratios taken in the same run:
+machine falls on all of them alike), medians reported, and the ratios taken in the same run (the run's against
+``simulate_fmu``'s median, the target's figure; beside it the median of each round's own ratio):
 
 - ``run``: ``cartpole-hil run --quiet`` of the default scenario (10 s simulated, every output file written);
 - ``simulate_fmu``: a process that imports FMPy and runs ``fmpy.simulate_fmu`` on the same FMU for 10 s at
-  1 ms (Co-Simulation), the floor a Python co-simulation of this plant starts from;
+  1 ms (Co-Simulation), the floor a Python co-simulation of this plant starts from, in the environment the bench
+  was given (without what the program sets for its own processes, hil.cli.main.BLAS_THREADS);
 - ``run --help``: the parser of the main command alone;
 - ``bench --help``: the benchmarks' list, which imports none of them.
 
