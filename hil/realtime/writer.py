@@ -568,10 +568,7 @@ class _Outputs:
                     rows = np.fromfile(Path(self.spool) / "rows.f64", dtype="<f8") if self.rows else np.empty(0)
                     t = rows.reshape(-1, SERIES["rows"])[:, 0].copy()
                 self.recording.finish(end.get("can"), t, end.get("secoc_bursts", ()))
-                with open(self.rrd_path, "rb") as f:  # rerun writes on its own thread and only logs its errors
-                    f.seek(max(0, os.path.getsize(self.rrd_path) - 12))
-                    if not f.read().startswith(b"RRF2FOOT"):
-                        raise OSError(5, "rerun could not finish the recording")
+                self._recorder.check_rrd_complete(Path(self.rrd_path))
         except _Failed:
             raise
         except Exception as exc:
