@@ -358,9 +358,8 @@ def write_rerun(path: Path, arrays: Mapping[str, np.ndarray], buffers: RunBuffer
         rec.send_columns(LATENCY.entity, indexes=[_time_column(np.asarray(buffers.frame_t, dtype=float))],
                          columns=rr.Scalars.columns(scalars=values[LATENCY.entity]))
     _write_bursts(rec, buffers.secoc_bursts)
-    if period_s is None:
-        period_s = float(np.median(np.diff(t))) if t.size > 1 else ANIMATION_FRAME_S
-    _write_animation(rec, t, arrays["x"], arrays["phi"], pole_length, period_s)
+    _write_animation(rec, t, arrays["x"], arrays["phi"], pole_length,
+                     tick_period(t) if period_s is None else period_s)
     _close(rec, path)
 
 
@@ -466,6 +465,12 @@ def _close(rec: Any, path: Path) -> None:
 
 #: The animation's frame period in simulated time, s (50 frames per second).
 ANIMATION_FRAME_S = 0.02
+
+
+def tick_period(t: np.ndarray) -> float:
+    """The ticks' period where none is given: the median of their spacing (:data:`ANIMATION_FRAME_S` for fewer
+    than two ticks)."""
+    return float(np.median(np.diff(t))) if t.size > 1 else ANIMATION_FRAME_S
 
 
 def animation_step(period_s: float) -> int:

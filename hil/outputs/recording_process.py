@@ -218,13 +218,12 @@ class _WholeRun:
     def __init__(self, arrays: Mapping[str, Any], buffers: Any) -> None:
         import numpy as np  # the run has it by now (this module is imported by `run --help`)
 
-        from hil.outputs.recorder import ANIMATION_FRAME_S, ROW_COLUMNS
+        from hil.outputs.recorder import ROW_COLUMNS, tick_period
 
         table = np.column_stack([np.asarray(arrays[name], dtype=np.float64) for name in ROW_COLUMNS])
         self.flat = array.array("d", table.tobytes())
         self.frame_t, self.frame_latency = list(buffers.frame_t), list(buffers.frame_latency)
-        t = table[:, 0]  # the tick period where none is given, as write_rerun takes it
-        self.period_s = float(np.median(np.diff(t))) if t.size > 1 else ANIMATION_FRAME_S
+        self.period_s = tick_period(table[:, 0])  # where none is given, as write_rerun takes it
 
 
 def child_pythonpath() -> str:
