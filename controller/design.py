@@ -27,6 +27,7 @@ from controller.errors import ConfigError, DesignError
 from plant_fmu import reference
 from plant_fmu.cache import cache_dir
 from plant_fmu.reference import PlantParams
+from plant_fmu.toolchain import replace_atomically
 
 FORMAT = 1
 SOLVERS = ("CLARABEL", "SCS")
@@ -305,9 +306,7 @@ def cached_design(cfg: DesignConfig | None = None) -> dict[str, Any]:
         except ConfigError:
             pass
     doc = design(cfg)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    save_gains(doc, tmp)
-    os.replace(tmp, path)
+    replace_atomically(path, lambda tmp: save_gains(doc, tmp))
     return doc
 
 

@@ -20,14 +20,13 @@ import functools
 import hashlib
 import json
 import math
-import os
 import platform
 from typing import Sequence
 
 import numpy as np
 
 from controller.errors import ConfigError
-from plant_fmu.toolchain import ToolchainError, cache_dir, installed_version
+from plant_fmu.toolchain import ToolchainError, cache_dir, installed_version, replace_atomically
 
 
 def hoicd_matrices(eps: float, alpha: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -122,16 +121,11 @@ def _cached(kind: str, period_s: float, eps: float, coeffs: tuple[float, ...], n
     except (OSError, ValueError, KeyError, TypeError):
         pass
     values = compute()
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    entry = json.dumps({"key": key, "coefficients": list(values)})
     try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump({"key": key, "coefficients": list(values)}, f)
-        os.replace(tmp, path)
+        replace_atomically(path, lambda tmp: tmp.write_text(entry, encoding="utf-8"))
     except OSError:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        pass
     return values
 
 

@@ -23,6 +23,7 @@ them into its own package's error (FmuError, controller.errors.BuildError) with 
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import importlib.metadata
@@ -31,7 +32,7 @@ import os
 import shlex
 import shutil
 import subprocess
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -194,6 +195,21 @@ def installed_version(name: str) -> str | None:
         if line.startswith("Version:"):
             return line[len("Version:"):].strip()
     return dist.version  # an unusual file: the e-mail parser's answer
+
+
+def replace_atomically(path: Path, write: Callable[[Path], object]) -> None:
+    """A cache entry written whole: ``write(temporary)`` beside ``path``, then renamed over it, so that a reader in
+    another process finds the old entry or the new one, never half of one; the temporary file goes when writing
+    fails. OSError as it comes (a cache that cannot be written is the caller's to give up on)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def record_path(artifact: Path) -> Path:
