@@ -11,7 +11,6 @@ import dataclasses
 import functools
 import hashlib
 import importlib
-import importlib.metadata
 import json
 import math
 import os
@@ -25,9 +24,8 @@ import numpy as np
 from controller import fuzzy
 from controller.errors import ConfigError, DesignError
 from plant_fmu import reference
-from plant_fmu.cache import cache_dir
 from plant_fmu.reference import PlantParams
-from plant_fmu.toolchain import replace_atomically
+from plant_fmu.toolchain import cache_dir, installed_version, replace_atomically
 
 FORMAT = 1
 SOLVERS = ("CLARABEL", "SCS")
@@ -281,18 +279,14 @@ def _design(cfg: DesignConfig) -> dict[str, Any]:
     }
 
 
-@functools.lru_cache(maxsize=None)  # once per process: reading package metadata costs ~8 ms
+@functools.lru_cache(maxsize=None)  # once per process: it reads three modules and five packages' metadata
 def source_digest(modules: tuple[str, ...] = DESIGN_MODULES, packages: tuple[str, ...] = DESIGN_PACKAGES) -> str:
     """Hash of the source files of `modules` and the installed versions of `packages`."""
     h = hashlib.sha256()
     for name in modules:
         h.update(name.encode() + b"\0" + Path(importlib.import_module(name).__file__).read_bytes() + b"\0")
     for name in packages:
-        try:
-            version = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            version = "-"
-        h.update(f"{name}={version}\0".encode())
+        h.update(f"{name}={installed_version(name) or '-'}\0".encode())
     return h.hexdigest()[:16]
 
 
