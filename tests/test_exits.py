@@ -139,6 +139,35 @@ def test_an_io_error_names_the_file_and_leaves_no_metrics(fmu_path, tmp_path, mo
     assert not [n for n in names if ".tmp-" in n]
 
 
+def test_a_full_disk_at_the_can_logs_last_write_is_that_error(fmu_path, tmp_path, monkeypatch):
+    """The disk fills as the CAN log's last frames are written, after the loop: OutputError naming can.blf and
+    ENOSPC (exit 3), not the closed log that the link's shutdown then met with the frames still queued (a
+    BusError, exit 2: seen once in a fresh clone's CI on a 1 MiB disk)."""
+    from bus.canlog import CanLogWriter
+    from hil.rig.master import _Loop
+
+    over: list[bool] = []
+    loop_run, write_many = _Loop.run, CanLogWriter.write_many
+
+    def run(self, *args, **kwargs):
+        try:
+            return loop_run(self, *args, **kwargs)
+        finally:
+            over.append(True)
+
+    def full_once(self, msgs):
+        if len(over) == 1:  # the first write after the loop: the one that finds the disk full
+            over.append(True)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return write_many(self, msgs)
+
+    monkeypatch.setattr(_Loop, "run", run)
+    monkeypatch.setattr(CanLogWriter, "write_many", full_once)
+    with pytest.raises(OutputError, match=r"can\.blf: No space left on device"):
+        run_scenario(_short(), tmp_path / "run", fmu_path=fmu_path)
+    assert len(over) == 2  # the failing write did happen
+
+
 def test_metrics_json_is_never_left_half_written(fmu_path, tmp_path, monkeypatch):
     def cut_short(path, metrics):
         Path(path).write_text('{"stabilized": ')

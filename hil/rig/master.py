@@ -268,6 +268,9 @@ def _close(rig: Rig, log: Any, loop: "_Loop | None" = None) -> dict[str, Any]:
                     log.finish(ch.error_counter_history() if hasattr(ch, "error_counter_history") else None,
                                rig.io.secoc_burst_list())
             finally:
+                # the link lets go of it first: rig.close below shuts the link down, which writes whatever its log
+                # still holds (events a failed flush above left), and would report a closed log for the error
+                rig.link.attach_log(None)
                 log.stop()
             if loop is not None and loop.streamed:
                 loop.collect(log)
